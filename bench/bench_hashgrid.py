@@ -183,6 +183,11 @@ def section(results: list[dict], equal: dict, mach: dict, batch: int, reps: int,
         "-> MLP 32-64-64-8 (ReLU) -> MSE -> backward -> Adam (fused, lr 1e-2, eps 1e-15). "
         "Encode: the encoding's forward and table gradient alone. Median of "
         f"{reps} interleaved repetitions after one warm-up; CPU = process CPU time.",
+        "- Fast path: one C++/OpenMP kernel per direction (`citymath/csrc/hashgrid.cpp`); "
+        "forward: index math, weights and gathers fused, AVX2 for 8 points at a time, work "
+        "items (level, 2048 points) handed out dynamically in level-major order; backward: "
+        "the table gradient is a scatter-add partitioned by level across threads (no atomics, "
+        "no per-thread copies), each level zeroed by its owner thread.",
         "- The machine is shared with other jobs: the load average is given with each table. "
         "Above the core count, threads wait for time slices at every parallel region, which "
         "inflates everything and the reference's ~2000 small ops per step most; the "

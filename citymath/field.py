@@ -258,6 +258,10 @@ class SubModel(nn.Module):
         ``features`` (R, 4), ``opacity`` (R,), ``depth`` (R,, expected local distance), ``s_depth``
         (expected contracted arc length) and, for the losses, ``samples``, ``weights``, ``sigma``.
         ``t_min`` (scalar or (R,)) is the near bound of each ray (block-local distance).
+        Early termination (training, with autograd on): samples behind transmittance ``early_stop`` are
+        dropped before the differentiable pass, found by a no-grad pass of the field; without autograd
+        there is one pass over all samples (the dropped ones would add < early_stop) (an estimate from the occupancy grid's per-cell density maximum instead was
+        measured to cost 2-4 dB on toycity: it cuts samples at the surface).
         With ``chunk`` the rays are rendered in chunks without autograd (evaluation)."""
         if chunk is not None:
             with torch.no_grad():
@@ -275,7 +279,7 @@ class SubModel(nn.Module):
         if samples is None:
             samples = sample_rays(origins, dirs, self.step, self.occupancy if use_occupancy else None, jitter,
                                   t_min=t_min)
-        if early_stop > 0 and len(samples):
+        if early_stop > 0 and len(samples) and torch.is_grad_enabled():
             with torch.no_grad():
                 sig = self.field.density(samples.positions)
                 w, t, _ = weights_from_density(sig, samples.delta, samples.ray_indices, n)

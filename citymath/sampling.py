@@ -205,14 +205,15 @@ def _t_from(segs: RaySegments, rows: torch.Tensor, flat: torch.Tensor, idx: torc
 
 def sample_rays(origins: torch.Tensor, dirs: torch.Tensor, step: float, occupancy: "OccupancyGrid | None" = None,
                 jitter: torch.Tensor | None = None, t_min: float | torch.Tensor = 0.0, t_max: float = 1e7,
-                segs: RaySegments | None = None, coarse: int = 8) -> Samples:
+                segs: RaySegments | None = None, coarse: int = 4) -> Samples:
     """Samples at a constant contracted arc-length ``step`` (jitter (R,) in [0, 1) shifts each ray's
     lattice; None: 0.5), kept where ``occupancy`` says so (None: all). Returns float32 packed samples.
 
     With an occupancy grid the lattice is visited coarse to fine: intervals of ``coarse`` steps are
     tested at their midpoint against the grid max-pooled to cells of at least that length and dilated
-    by one cell (conservative: every point of such an interval lies in the dilated cell), and only
-    surviving intervals are split into steps and tested cell by cell."""
+    by one cell (conservative: every point of a straight interval lies in that dilated cell; intervals
+    holding a region breakpoint are always refined), and only surviving intervals are split into steps
+    and tested cell by cell."""
     if segs is None:
         segs = ray_segments(origins, dirs, t_min, t_max)
     r = origins.shape[0]
@@ -231,9 +232,15 @@ def sample_rays(origins: torch.Tensor, dirs: torch.Tensor, step: float, occupanc
         cvalid = cedges + step <= total[:, None]  # the interval holds at least one whole step
         n_cand = int(((total - jitter * step) / step).floor().clamp(min=0).sum()) if r else 0
         if occupancy is not None and coarse > 1:
+            # the midpoint test is conservative where an interval is straight (all its points lie
+            # within big / 2 of the midpoint, inside the dilated cell); intervals holding a region
+            # breakpoint (a kink, or a jump of the contraction at a tie |x_i| = |x_j| > 1) are kept
             allr = torch.arange(r, device=dev)
             flat, _, lam = _lookup(segs, allr, cedges + 0.5 * big)
-            cvalid &= occupancy.lookup_coarse(_positions_at(segs, flat, lam), big)
+            hit = occupancy.lookup_coarse(_positions_at(segs, flat, lam), big)
+            bidx = ((segs.cum - jitter[:, None] * step) / big).floor().long().clamp_(0, nc)
+            kink = torch.zeros(r, nc + 1, dtype=torch.bool, device=dev).scatter_(1, bidx, True)[:, :nc]
+            cvalid &= hit | kink
         rows, cols = torch.nonzero(cvalid, as_tuple=True)
         empty = torch.zeros(0, dtype=torch.float32, device=dev)
         if rows.numel() == 0:

@@ -264,3 +264,4 @@ def test_deferred_mlp_residual_and_export_layout():
     y = x @ torch.tensor(w["0_weights"]) + torch.tensor(w["0_bias"])
     assert torch.allclose(y, mlp.layers[0](x), atol=1e-5)
     assert math.isfinite(sum(w["2_bias"]))
+

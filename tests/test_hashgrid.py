@@ -191,12 +191,14 @@ def test_near_exact_at_vertices_any_resolution(impl, dim, n_levels, log2, base, 
 # ------------------------------------------------------------------------------ fast == reference
 
 
+# n_feat 1, 2, 4, 8 take the SIMD code, 3 the generic scalar code; wide features only with the
+# small tables, to keep memory and time down
+FWD_CASES = [(*c, f) for c in CONFIGS for f in (1, 2, 3, 4, 8) if c[2] <= 16 or f <= 2]
+
+
 @needs_ext
-@pytest.mark.parametrize("dim,n_levels,log2,base,maxr", CONFIGS)
-@pytest.mark.parametrize("n_feat", [1, 2, 3, 4, 8])
+@pytest.mark.parametrize("dim,n_levels,log2,base,maxr,n_feat", FWD_CASES)
 def test_fast_matches_reference_forward(dim, n_levels, log2, base, maxr, n_feat, code_path):
-    if log2 > 16 and n_feat > 2:
-        pytest.skip("kept small: wide features are covered by the smaller tables")
     res = hg.level_resolutions(n_levels, base, maxr)
     table = table_for(n_levels, 2**log2, n_feat)
     x = points(3000, dim)

@@ -11,17 +11,25 @@ Inputs: ``scene`` (workers.ingest) and ``partition`` (workers.partition) folders
 
 Training, in the block-local frame ``local = (world - center) * scale`` (float64 subtraction first):
 every training ray of the block (its mask pixels of its cameras) is explained whole: the block's
-cell in detail, the rest of the ray in the contracted far field. Samples are placed at a constant
-contracted step (``citymath.sampling``), kept where an occupancy grid says so and cut where the
-transmittance falls below ``early_stop``. The occupancy grid starts from a **geometry prior from the
-sparse points**: the slab between the ground (scene ``ground_z``) and a height field of the points
-(max-filtered, plus a margin), the dilated points themselves and the sky shell at infinity; it is then
-narrowed by the densities the field actually has (decaying maximum over training samples); after
-``prior_until`` of the steps only prior cells the field fills stay occupied. Losses (weights in the
-recipe): Charbonnier on RGB, distortion, sparsity on random points of occupied cells, accumulation
-entropy, and sparse depth from the SfM points projected into the training views (z-buffer visibility
-test). Adam with an exponential learning-rate decay, coarse-to-fine hash levels. Evaluation on the
-block's own pixels of the held-out views: PSNR, SSIM, LPIPS (AlexNet, ``citymath.metrics``).
+cell in detail, the rest of the ray in the contracted far field. Each ray starts at its camera's near
+bound (0.8 x the distance of the nearest sparse point the camera sees: no floaters in front of the
+lens). Samples are placed at a constant contracted step (``citymath.sampling``), kept where an
+occupancy grid says so and cut where the transmittance falls below ``early_stop`` (a no-grad pass).
+
+The occupancy grid starts from a **geometry prior from the sparse points**: the slab between the
+ground (scene ``ground_z``) and a height field of the points (max-filtered over ``prior_radius``,
+plus ``prior_margin``), the dilated points themselves and the sky shell at infinity. No cell outside
+the prior is ever occupied (the air above the roofs cannot fill with floaters). Inside it, the grid
+keeps a decaying maximum of the densities seen by the training samples and by random probes of prior
+cells; after ``prior_until`` of the steps only cells the field fills stay occupied.
+
+Losses (weights in the recipe): Charbonnier on RGB, distortion, sparsity on random points of
+occupied cells, accumulation entropy, and sparse depth from the SfM points projected into the
+training views (visibility by a z-buffer and by the points' height field: a building in between
+hides a point). Adam with an exponential learning-rate decay, coarse-to-fine hash levels.
+Evaluation every ``eval_every`` steps on the block's own pixels of the held-out views (the
+partition's masks of the block's eval cameras): PSNR, SSIM, LPIPS (AlexNet, ``citymath.metrics``),
+each line with step, wall time and process CPU time.
 
 Checkpoints (``ckpt.save`` every ``ckpt_every`` steps; one ``state.safetensors`` with parameters,
 Adam state, occupancy grid, RNG state, step, wall time, and the log so far) make a resumed run
@@ -109,7 +117,7 @@ class Recipe:
                               "of the core cube", 3.0)
     early_stop: float = doc("drop samples whose transmittance is below this (found by a no-grad pass)", 1e-4)
     # optimization
-    steps: int = doc("training steps", 1200)
+    steps: int = doc("training steps", 600)
     rays_per_batch: int = doc("rays per step", 2048)
     lr: float = doc("initial Adam learning rate", 1e-2)
     lr_final: float = doc("final learning rate (exponential decay from lr)", 1e-3)
@@ -127,10 +135,10 @@ class Recipe:
     depth_weight: float = doc("weight of the sparse-point depth loss", 0.1)
     depth_window: float = doc("window of the depth loss along the ray, in sampling steps", 2.0)
     # evaluation and checkpoints
-    eval_every: int = doc("steps between evaluations on the held-out views (0: only at the end)", 300)
+    eval_every: int = doc("steps between evaluations on the held-out views (0: only at the end)", 200)
     eval_max_views: int = doc("held-out views used per evaluation (0: all)", 0)
     lpips: bool = doc("compute LPIPS (AlexNet) at evaluations", True)
-    ckpt_every: int = doc("steps between checkpoints (0: none)", 300)
+    ckpt_every: int = doc("steps between checkpoints (0: none)", 200)
     seed: int = doc("random seed (rays, jitter, backgrounds, initialization)", 0)
 
     def validate(self) -> None:
