@@ -10,10 +10,10 @@ source:
 partition:
   grid: [2, 2]
 train:
-  steps: 600
+  steps: 900
   rays_per_batch: 1024
-  eval_every: 200
-  ckpt_every: 200
+  eval_every: 300
+  ckpt_every: 300
 lod:
   steps: 200
 refine:

@@ -125,6 +125,8 @@ def cmd_run(args) -> int:
     print(f"run {run_id} ({mode}): {'succeeded' if ok else 'failed'}; store {store.url}")
     if ok and "package" in runs:
         scene = _export_scene(store, runs["package"].digest, base / "scenes" / cfg.name)
+        if "viewer_check" in runs:  # the check's screenshots and compared views, beside the scene
+            _export_scene(store, runs["viewer_check"].digest, scene / "check")
         print(f"scene: {scene}\nview it: python -m orchestrator serve {scene}")
     for r in runs.values():
         if r.state.value == "failed":

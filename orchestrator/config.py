@@ -13,7 +13,7 @@ from typing import Literal
 
 import yaml
 
-from workers import bake, ingest, lod_distill, package, partition, refine, synth, train_block
+from workers import bake, ingest, lod_distill, package, partition, refine, synth, train_block, viewer_check
 from workers.common import BadInput, doc, parse
 
 
@@ -59,6 +59,7 @@ class StageResources:
                             default_factory=Resources)
     bake: Resources = doc("one block's bake task", default_factory=Resources)
     package: Resources = doc("scene manifest and viewer folder", default_factory=Resources)
+    viewer_check: Resources = doc("the packaged scene in headless Chromium", default_factory=Resources)
 
 
 @dataclass(frozen=True)
@@ -101,6 +102,11 @@ class Config:
                             default_factory=bake.Recipe)
     package: package.Recipe = doc("scene manifest and viewer folder",
                                   default_factory=package.Recipe)
+    viewer_check: viewer_check.Recipe = doc("the packaged scene in the WebGL2 viewer against the "
+                                            "reference renderer", default_factory=viewer_check.Recipe)
+    browser_check: Literal["auto", "on", "off"] = doc(
+        "run viewer_check: auto (when Chromium and Playwright are here, else left out), on (refuse "
+        "to start without them), off", "auto")
     store: StoreConfig = doc("artifact store", default_factory=StoreConfig)
     ray: RayConfig = doc("Ray connection", default_factory=RayConfig)
     resources: StageResources = doc("resources per stage", default_factory=StageResources)

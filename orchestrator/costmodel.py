@@ -113,6 +113,8 @@ MACROBLOCK_FRACTION_AT_64 = 0.23  # occupied 8^3 macroblocks at S = 64: measured
 PACKAGE_FIXED_S = 30.0            # package: manifest, schema check, copying the baked folders
 REFERENCE_RENDER_S_PER_PIXEL = 2e-6  # package's quality report: the CPU reference renderer of the
                                      # baked assets on every eval view (~0.5 MP/s, assumption)
+VIEWER_CHECK_FIXED_S = 60.0       # viewer_check: Chromium start, block fetch/decode/upload, 3
+                                  # screenshots (toycity: 50-110 s on 2 shared cores, measured)
 GPU_MEMORY_GB = 80.0              # A100 / H100 80 GB (the deploy/ worker groups)
 
 
@@ -316,7 +318,7 @@ class Prediction:
         return next(s for s in self.stages if s.stage == name)
 
 
-CPU_STAGES = frozenset({"synth", "ingest", "partition", "package"})
+CPU_STAGES = frozenset({"synth", "ingest", "partition", "package", "viewer_check"})
 
 
 def gpu_gathers_per_s() -> float:
@@ -530,6 +532,12 @@ def predict(cfg, blocks: list[BlockLoad] | None = None, capture: Capture | None 
             secs = PACKAGE_FIXED_S + n_eval_views * w * h * REFERENCE_RENDER_S_PER_PIXEL
             host = (HOST_RUNTIME_GB + 2.0) * GB
             notes_by_stage[st] = f"manifest, copy, reference renders of {n_eval_views} eval views"
+        elif st == "viewer_check":
+            vc = cfg.viewer_check
+            # the browser (SwiftShader) and the reference renderer each draw every compared view
+            secs = VIEWER_CHECK_FIXED_S + 2 * vc.views * w * h * vc.scale ** 2 * REFERENCE_RENDER_S_PER_PIXEL
+            host = (HOST_RUNTIME_GB + 2.0) * GB
+            notes_by_stage[st] = f"{vc.views} views in headless Chromium and the reference renderer"
         else:
             secs = 0.0
             notes_by_stage[st] = "no cost model for this stage"

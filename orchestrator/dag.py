@@ -58,6 +58,8 @@ class NodeRun:
     error: str | None = None
     bad_input: bool = False      # failed on the user's input (the run then stores nothing)
     node_id: str | None = None   # the Ray node that computed it
+    started: float | None = None  # epoch seconds of the task body's start and end (computed nodes)
+    ended: float | None = None
 
 
 def should_retry(error: BaseException, attempts: int, max_retries: int) -> bool:
@@ -114,7 +116,8 @@ def execute(store_url: str, stage_name: str, recipe: dict, inputs: dict[str, str
         wall = time.time() - t0
         digest = store.put_tree(out)
         store.put_action(key, digest, metrics=metrics, wall_s=wall, ray_task_id=_task_id())
-        return {"digest": digest, "metrics": metrics, "wall_s": wall, "node_id": _node_id()}
+        return {"digest": digest, "metrics": metrics, "wall_s": wall, "node_id": _node_id(),
+                "started": t0, "ended": time.time()}
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
@@ -257,7 +260,9 @@ class Driver:
         self.store.update_run(self.run_id, {name: {
             "state": r.state.value, "stage": r.node.stage, "block": r.node.block, "key": r.key,
             "outputs": r.digest, "inputs": sorted(d.split("/")[0] for d in self._inputs(r).values()), "wall_s": round(r.wall_s, 3), "attempts": r.attempts,
-            "metrics": r.metrics, "error": r.error, "node_id": r.node_id} for name, r in self.runs.items()})
+            "metrics": r.metrics, "error": r.error, "node_id": r.node_id,
+            **({"started": r.started, "ended": r.ended} if r.ended is not None else {})}
+            for name, r in self.runs.items()})
         self.on_change(self)
 
     def _inputs(self, r: NodeRun) -> dict[str, str]:
@@ -365,7 +370,7 @@ class Driver:
                 r.error += "\n" + "".join(traceback.format_exception(e))[-4000:]
             monitor.count_node(r.node.stage, "failed")
             return
-        r.node_id = out.get("node_id")
+        r.node_id, r.started, r.ended = out.get("node_id"), out.get("started"), out.get("ended")
         self._finish(r, out["digest"], out["metrics"], out["wall_s"], State.DONE)
 
 

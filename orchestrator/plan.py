@@ -13,8 +13,10 @@ from pathlib import Path
 from typing import Any, Callable
 
 from orchestrator.config import Config, Resources
-from workers import lod_distill, refine
-from workers.common import read_json
+from workers import lod_distill, refine, viewer_check
+from workers.common import BadInput, read_json
+
+VIEWER_DIR = Path(__file__).resolve().parents[1] / "viewer"
 
 
 @dataclass
@@ -54,6 +56,10 @@ def build(cfg: Config, base: Path) -> Plan:
                           external={"source": str(source)}))
         left_out.append({"what": "synth", "reason": f"the photos come from {source}"})
     nodes.append(Node("partition", "partition", cfg.partition, {"scene": "ingest"}, res.partition))
+    if cfg.browser_check == "on":
+        ok, why = viewer_check.available()
+        if not ok:
+            raise BadInput(f"browser_check: on, but {why}")
     return Plan(nodes, left_out)
 
 
@@ -61,7 +67,9 @@ def expand(cfg: Config, plan: Plan, done: Node, folder: Callable[[], Path]) -> l
     """Nodes that become known once node ``done`` has produced its artifact (``folder()``).
 
     After the partition: one train_block per level-0 block, one lod_distill per coarse block (from
-    its children), refine when blocks meet at seams, one bake per block of every level, package.
+    its children), refine when blocks meet at seams, one bake per block of every level, package,
+    and the browser check of the packaged scene (its input ``viewer`` is the viewer folder, so a
+    viewer change reruns the check alone).
     """
     if done.stage != "partition":
         return []
@@ -92,6 +100,12 @@ def expand(cfg: Config, plan: Plan, done: Node, folder: Callable[[], Path]) -> l
     if joint:
         package_inputs["mlp"] = "refine"
     new.append(Node("package", "package", cfg.package, package_inputs, res.package))
+    ok, why = viewer_check.available() if cfg.browser_check != "off" else (False, "browser_check: off")
+    if ok:
+        new.append(Node("viewer_check", "viewer_check", cfg.viewer_check, {"site": "package", "scene": "ingest"},
+                        res.viewer_check, external={"viewer": str(VIEWER_DIR)}))
+    else:
+        plan.left_out.append({"what": "viewer_check", "reason": why})
     plan.nodes.extend(new)
     return new
 

@@ -48,7 +48,7 @@ FORMAT = "cityweb.report/1"
 METRICS = ("psnr", "ssim", "lpips")
 CURVE_KEYS = ("step", "wall_s", "cpu_s", "loss", "eval_views", "rays_per_s", "samples_per_ray")
 NOT_IN_RUN = "not in this run"
-_STAGE_ORDER = ("synth", "ingest", "partition", "train_block", "lod_distill", "refine", "bake", "package")
+_STAGE_ORDER = ("synth", "ingest", "partition", "train_block", "lod_distill", "refine", "bake", "package", "viewer_check")
 
 __all__ = ["write_report", "collect", "read_curve", "aggregate_curves", "schedule",
            "render_work_precision", "plot_bake_work_precision", "plot_render_work_precision", "FORMAT"]
@@ -225,7 +225,7 @@ def collect(store, run: Mapping[str, Any], extra: Mapping[str, Any] | None = Non
     created = _num(run.get("created"))
     end = _num(run.get("finished")) or _num(run.get("updated"))
     sched = schedule(nodes_rec, created)
-    nodes, curves, bakes, browser, package = [], {}, [], [], None
+    nodes, curves, bakes, browser, screenshots, package = [], {}, [], [], [], None
     for name in sorted(nodes_rec, key=lambda k: (_stage_rank(nodes_rec[k].get("stage", "")), k)):
         n = nodes_rec[name]
         tree = _tree(store, n.get("outputs"))
@@ -260,8 +260,15 @@ def collect(store, run: Mapping[str, Any], extra: Mapping[str, Any] | None = Non
             rows = _json_file(store, tree, "browser_vs_reference.json")
             rows = rows.get("views") if isinstance(rows, dict) else rows
         if isinstance(rows, list):
-            browser += [{"node": name, "view": str(r.get("view", r.get("camera", i))), "psnr": _num(r.get("psnr"))}
+            browser += [{"node": name, "view": str(r.get("view", r.get("camera", i))), "psnr": _num(r.get("psnr")),
+                         "psnr_browser_vs_gt": _num(r.get("psnr_browser_vs_gt")),
+                         "psnr_reference_vs_gt": _num(r.get("psnr_reference_vs_gt")),
+                         "blocks": len(r["blocks"]) if isinstance(r.get("blocks"), list) else None,
+                         "frame_ms": _num(r.get("frame_ms"))}
                         for i, r in enumerate(rows) if isinstance(r, dict)]
+        if tree is not None:
+            screenshots += [{"node": name, "name": f, "digest": tree.files[f].digest}
+                            for f in sorted(tree.files) if f.startswith("screenshots/") and f.endswith(".png")]
         if n.get("stage") == "package" or (tree is not None and "manifest.json" in tree.files
                                            and "report.json" in tree.files):
             rep = _json_file(store, tree, "report.json") or {}
@@ -302,7 +309,8 @@ def collect(store, run: Mapping[str, Any], extra: Mapping[str, Any] | None = Non
     run_wall = (end - created) if end is not None and created is not None else None
     overhead = {"run_wall_s": run_wall, "compute_s": compute, "critical_path_s": cp,
                 "cached_compute_s": sum(s["cached_compute_s"] for s in stages),
-                "timeline": "measured" if sched and all(v["measured"] for v in sched.values()) else "critical path"}
+                "timeline": "measured" if sched and all(v["measured"] or nodes_rec[k].get("state") == "cached"
+                                                   for k, v in sched.items()) else "critical path"}
     if run_wall:
         overhead["overhead_vs_serial_compute_s"] = run_wall - compute
         overhead["overhead_share_serial"] = (run_wall - compute) / run_wall
@@ -318,6 +326,7 @@ def collect(store, run: Mapping[str, Any], extra: Mapping[str, Any] | None = Non
         "baked_vs_trained": bakes or None,
         "package": package,
         "browser_vs_reference": browser or None,
+        "screenshots": screenshots or None,
         "sizes": {"total_bytes": sum(r["bytes"] or 0 for r in nodes),
                   "by_stage": {s["stage"]: s["bytes"] for s in stages},
                   "bake_bytes": sum(b["bytes"] or 0 for b in bakes) if bakes else None,
@@ -780,10 +789,18 @@ def _html(table: dict) -> str:
     s.append("<h2>Browser against reference</h2>")
     if table["browser_vs_reference"]:
         s += [_img(plots, "browser_vs_reference", "Browser against reference"),
-              _table(table["browser_vs_reference"], [("node", "node"), ("view", "view"), ("psnr", "PSNR dB")])]
+              _table(table["browser_vs_reference"], [("node", "node"), ("view", "view"), ("blocks", "blocks"),
+                                                      ("psnr", "browser vs reference dB"),
+                                                      ("psnr_browser_vs_gt", "browser vs photo dB"),
+                                                      ("psnr_reference_vs_gt", "reference vs photo dB"),
+                                                      ("frame_ms", "frame ms (SwiftShader)")])]
     else:
         s.append(f'<p class="absent">Browser against reference: {NOT_IN_RUN} (no node recorded '
                  "<code>browser_vs_reference</code>).</p>")
+    for shot in table.get("screenshots") or []:
+        if shot.get("file"):
+            s.append(f'<figure><img src="{html.escape(shot["file"])}" alt="viewer screenshot">'
+                     f'<figcaption>{html.escape(shot["node"])}: {html.escape(shot["name"])}</figcaption></figure>')
     s += ["<h2>Sizes</h2>", _img(plots, "sizes", "Bytes of every node's output"),
           f"<p>Total {_bytes(table['sizes']['total_bytes'])} over all nodes' outputs (not deduplicated)"
           + (f"; baked blocks {_bytes(table['sizes']['bake_bytes'])}, estimated VRAM "
@@ -864,6 +881,16 @@ def write_report(store, run_record: Mapping[str, Any], out_dir: str | Path, *, w
         path = out / f"{key}.png"
         path.unlink(missing_ok=True)  # a stale plot of an earlier report must not survive
         table["plots"][key] = path.name if fn(path) is not None else None
+    for shot in table["screenshots"] or []:  # copied beside the page: the report reads offline
+        dest = out / "screenshots" / f"{shot['node']}-{Path(shot['name']).name}"
+        try:
+            data = store.get_bytes(shot["digest"])
+        except Exception:  # noqa: BLE001 - a collected output: the page says nothing of it
+            shot["file"] = None
+            continue
+        dest.parent.mkdir(exist_ok=True)
+        dest.write_bytes(data)
+        shot["file"] = dest.relative_to(out).as_posix()
     (out / "report.json").write_text(json.dumps(_clean(table), indent=1, sort_keys=True, allow_nan=False,
                                                 default=str))
     index = out / "index.html"

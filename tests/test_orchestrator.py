@@ -19,7 +19,10 @@ def tiny_config(tmp_path, **overrides):
     data = yaml.safe_load(TINY.read_text())
     data["store"]["url"] = str(tmp_path / "store")
     for section, values in overrides.items():
-        data.setdefault(section, {}).update(values)
+        if isinstance(values, dict):
+            data.setdefault(section, {}).update(values)
+        else:
+            data[section] = values
     path = tmp_path / "tiny.yaml"
     path.write_text(yaml.safe_dump(data))
     return path
@@ -54,6 +57,14 @@ def test_rerun_hits_cache_and_recipe_change_recomputes_only_dependents(tmp_path)
                           "train_block[L0_1_0]", "refine", "bake[L0_0_0]", "bake[L0_1_0]",
                           "package"}
     assert counts(first) == {State.DONE: 9, State.CACHED: 0, State.FAILED: 0}
+    # every computed node records when its task body ran: the report's timeline is measured
+    from orchestrator import report
+
+    rec = next(r for r in store.list_runs() if r["run_id"] == "r1")
+    assert all(n["started"] <= n["ended"] for n in rec["nodes"].values())
+    sched = report.schedule(rec["nodes"], rec["created"])
+    assert all(v["measured"] for v in sched.values())
+    assert sched["package"]["start"] >= max(sched[b]["end"] for b in ("bake[L0_0_0]", "bake[L0_1_0]"))
     second, _ = run_inline(path, "r2")
     assert counts(second) == {State.DONE: 0, State.CACHED: 9, State.FAILED: 0}
     # A bake setting reruns the bakes; the package reruns only if a baked artifact changed

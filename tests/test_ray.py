@@ -29,18 +29,36 @@ def orchestrator(*args, cwd, env=None, timeout=600):
 
 
 def test_embedded_run_then_rerun_from_cache(tmp_path):
-    cfg = tiny_config(tmp_path)
+    """The whole graph on embedded Ray, the browser check included (Chromium inside a Ray task;
+    CI installs Chromium, so the check is on there); then a rerun served from the store."""
+    from workers import viewer_check
+
+    browser = viewer_check.available()[0] or bool(os.environ.get("CI"))
+    cfg = tiny_config(tmp_path, browser_check="on" if browser else "off")
+    n = 10 if browser else 9
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
     first = orchestrator("run", str(cfg), cwd=tmp_path, env=env)
     assert first.returncode == 0, first.stderr[-3000:]
-    assert "9 nodes: 9 computed, 0 cached, 0 failed" in first.stdout
+    assert f"{n} nodes: {n} computed, 0 cached, 0 failed" in first.stdout
     assert "train_block[L0_0_0]: running" in first.stderr  # driver progress
     second = orchestrator("run", str(cfg), cwd=tmp_path, env=env)
     assert second.returncode == 0, second.stderr[-3000:]
-    assert "9 nodes: 0 computed, 9 cached, 0 failed" in second.stdout
+    assert f"{n} nodes: 0 computed, {n} cached, 0 failed" in second.stdout
     assert "(cache)" in second.stdout  # no Ray needed when everything is stored
     status = orchestrator("status", str(cfg), cwd=tmp_path, env=env)
     assert status.returncode == 0 and "succeeded" in status.stdout
+    if browser:
+        check = tmp_path / "scenes" / "tiny" / "check"
+        rows = json.loads((check / "browser_vs_reference.json").read_text())["views"]
+        assert len(rows) == 1 and rows[0]["psnr"] >= 35.0 and rows[0]["cut_matches"]
+        levels = len(json.loads((tmp_path / "scenes" / "tiny" / "manifest.json").read_text())["levels"])
+        shots = ["blocks.png", "far.png", "view.png"] if levels > 1 else ["blocks.png", "view.png"]
+        assert sorted(p.name for p in (check / "screenshots").iterdir()) == shots
+        rep = orchestrator("report", str(cfg), "--out", str(tmp_path / "report"), cwd=tmp_path, env=env)
+        assert rep.returncode == 0, rep.stderr[-3000:]
+        table = json.loads((tmp_path / "report" / "report.json").read_text())
+        assert [r["psnr"] for r in table["browser_vs_reference"]] == [rows[0]["psnr"]]
+        assert table["plots"]["browser_vs_reference"]
 
 
 def _get(url, token, timeout=10):

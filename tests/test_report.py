@@ -135,14 +135,18 @@ def test_report_json_is_the_run_logs(tiny_run):
     for name, n in nodes.items():
         assert rows[name]["wall_s"] == n["wall_s"] and rows[name]["state"] == n["state"]
         assert rows[name]["bytes"] == store.open_tree(n["outputs"]).size
-        # the timeline: a node starts when the last of its inputs ends, and lasts its compute time
+        # the timeline is the measured one: when each task body ran, after its inputs ended, for at
+        # least its compute time (the rest is storing the output)
+        assert rows[name]["start_s"] == pytest.approx(n["started"] - run["created"])
+        assert rows[name]["end_s"] == pytest.approx(n["ended"] - run["created"])
         ends = [rows[by_output[d]]["end_s"] for d in n["inputs"] if d in by_output]
-        assert rows[name]["start_s"] == pytest.approx(max(ends, default=0.0))
-        assert rows[name]["end_s"] - rows[name]["start_s"] == pytest.approx(n["wall_s"])
+        assert rows[name]["start_s"] >= max(ends, default=0.0)
+        assert rows[name]["end_s"] - rows[name]["start_s"] >= n["wall_s"] - 1e-3
     ov = table["overhead"]
+    assert ov["timeline"] == "measured"
     assert ov["compute_s"] == pytest.approx(sum(n["wall_s"] for n in nodes.values()))
     assert ov["run_wall_s"] == pytest.approx(run["finished"] - run["created"])
-    assert 0 < ov["critical_path_s"] <= ov["compute_s"] <= ov["run_wall_s"]
+    assert ov["compute_s"] <= ov["critical_path_s"] <= ov["run_wall_s"]  # one process: serial
     # baked against trained, from the bake nodes' metrics
     bakes = {b["node"]: b for b in table["baked_vs_trained"]}
     assert set(bakes) == {k for k, n in nodes.items() if n["stage"] == "bake"} and bakes

@@ -218,6 +218,40 @@ def test_scene_server_binds_loopback_and_serves_nothing_else(tmp_path):
         srv.server_close()
 
 
+def test_viewer_check_server_serves_only_the_scene_and_viewer(tmp_path):
+    """The short-lived server of workers.viewer_check: loopback, GET, nothing outside its folders."""
+    import http.client
+    from urllib.parse import urlsplit
+
+    from workers.viewer_check import site_server
+
+    site, viewer = tmp_path / "site", tmp_path / "viewer"
+    site.mkdir()
+    viewer.mkdir()
+    (site / "manifest.json").write_text("{}")
+    (viewer / "main.js").write_text("export {};")
+    (tmp_path / "secret.txt").write_text("secret")
+    (site / "leak.json").symlink_to(tmp_path / "secret.txt")
+    with site_server(site, viewer) as url:
+        u = urlsplit(url)
+        assert u.hostname == "127.0.0.1" and _listening(u.port) == {"127.0.0.1"}
+
+        def get(target, method="GET"):
+            c = http.client.HTTPConnection(u.hostname, u.port, timeout=10)
+            c.request(method, target)
+            r = c.getresponse()
+            return r.status, r.read(), r.getheader("Content-Type")
+
+        assert get("/scene/manifest.json")[0] == 200
+        status, _, ctype = get("/viewer/main.js")
+        assert status == 200 and "javascript" in ctype  # ES modules need a JavaScript MIME type
+        for target in ("/scene/../secret.txt", "/scene/%2e%2e/secret.txt", "/scene/leak.json", "/secret.txt",
+                       "/etc/passwd", "/scene/..%2fsecret.txt", "/scene//etc/passwd"):
+            status, body, _ = get(target)
+            assert status in (400, 403, 404) and b"secret" not in body, target
+        assert get("/scene/manifest.json", "POST")[0] in (405, 501)
+
+
 def _listening(port: int) -> set[str]:
     """Addresses a local TCP port listens on (Linux /proc/net/tcp and tcp6)."""
     from pathlib import Path

@@ -309,3 +309,30 @@ def test_block_cache_lru_and_budget(shared_page):
     assert r["bytes"] <= 100 and r["peak"] <= 100 and max(r["peaks"]) <= 100
     assert "d" in r["resident"] and "big" not in r["resident"]
     assert r["refused"] >= 2 and r["failures"] == 0
+
+
+def test_viewer_check_stage_records_and_gates(scene, tmp_path):
+    """workers.viewer_check on the analytic city: the comparison is recorded (images, JSON,
+    screenshots, the far camera past the handover), and a view below psnr_min fails the stage."""
+    from workers import viewer_check as vc
+
+    man = json.loads((scene / "manifest.json").read_text())
+    like = vc.View("v", vs.look_at((4.0, -4.0, 2.0), (0.0, 0.0, 0.0)), 64, 48, **{k: v for k, v in K.items()
+                                                                                  if k in ("fx", "fy", "cx", "cy")})
+    far = vc.far_view(man, like, 64, 48)
+    cut = br.lod_cut(man["blocks"], man["levels"], far.c2w[:, 3])
+    assert {man["blocks"][i]["level"] for i in cut} == {1}  # beyond the handover: the coarse level only
+
+    # the stage's own CLI, in a process of its own (this one already drives a Playwright browser)
+    import subprocess
+
+    proc = subprocess.run([sys.executable, "-m", "workers.viewer_check", str(tmp_path / "out"), "--site", str(scene),
+                           "--set", "views=1", "--set", "scale=0.25", "--set", "psnr_min=300",
+                           "--set", "screenshot_size=[120, 90]"], capture_output=True, text=True, timeout=600,
+                          cwd=ROOT)
+    assert proc.returncode == 1 and "psnr_min 300" in proc.stderr.strip().splitlines()[-1]  # none matches to 300 dB
+    rows = json.loads((tmp_path / "out" / "browser_vs_reference.json").read_text())["views"]
+    assert len(rows) == 1 and rows[0]["psnr"] >= PSNR_MIN and rows[0]["cut_matches"]
+    assert (tmp_path / "out" / "views" / f"{rows[0]['view']}_browser.png").is_file()
+    assert sorted(p.name for p in (tmp_path / "out" / "screenshots").iterdir()) == ["blocks.png", "far.png",
+                                                                                      "view.png"]

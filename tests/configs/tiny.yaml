@@ -49,3 +49,9 @@ refine:
 bake:
   occupancy_max_rays: 4096
   eval_max_views: 1
+viewer_check:
+  views: 1
+  scale: 1.0
+  screenshot_size: [160, 120]
+# Chromium adds ~20 s per run: tests/test_ray.py's embedded run turns the check on
+browser_check: "off"
