@@ -1,7 +1,8 @@
 """Frame time of the WebGL2 viewer in headless Chromium, and the viewer screenshots in docs/.
 
-Serves a packaged scene (``--scene DIR``; default: the analytic demo city of
-``bench/viewer_scene.py``, built once into ``runs/viewer-demo``) with ``orchestrator.serve``, opens
+Serves packaged scenes with ``orchestrator.serve``: the analytic city of ``bench/viewer_scene.py``
+(built once into ``runs/viewer-demo``; fixed cameras of every level mix) and the trained demo scene
+(``configs/scenes/toycity`` after the demo run, or ``--scene DIR``; its held-out and far cameras); opens
 the viewer in Debian's Chromium through Playwright (WebGL2 on SwiftShader, i.e. on the CPU), loads
 every block a camera needs and then times ``--frames`` frames per (camera, canvas size): the full
 frame (LOD cut, visibility order, every block's ray march, blending, the deferred-MLP pass, the
@@ -9,7 +10,7 @@ blit to the canvas) until a 1-pixel readback returns, so the GPU work is inside 
 
     python bench/bench_viewer.py                      # print the table
     python bench/bench_viewer.py --write              # also (re)write "## Viewer" in docs/benchmarks.md
-    python bench/bench_viewer.py --screenshots docs   # docs/viewer-*.png (a finer bake: S=64, T=128)
+    python bench/bench_viewer.py --screenshots docs   # docs/viewer-*.png of the analytic city (S=64, T=128)
 
 The section is the text from its "## Viewer" heading to the next "## " heading; other sections of
 docs/benchmarks.md are left as they are.
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import re
@@ -33,13 +35,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench import viewer_scene as vs  # noqa: E402
+from workers.viewer_check import CHROME_ARGS, chromium_path  # noqa: E402
+
+CHROMIUM = chromium_path()
 
 HEADING = "## Viewer"
 DOC = ROOT / "docs" / "benchmarks.md"
-CHROMIUM = "/usr/bin/chromium"
-CHROME_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-               "--disable-background-networking", "--disable-component-update", "--disable-sync",
-               "--no-first-run", "--disable-quic"]
+TRAINED = ROOT / "configs" / "scenes" / "toycity"  # what `python -m orchestrator run configs/toycity.yaml` exports
 CAMERAS = {
     "overview": ((7.0, -7.0, 5.5), (0.0, 0.0, 0.2)),
     "mixed LOD": ((-4.5, -4.5, 1.2), (1.0, 1.0, 0.0)),
@@ -80,48 +82,74 @@ def gl_renderer(page) -> str:
     }""")
 
 
-def run_bench(scene: Path, sizes, frames: int, exact: bool) -> dict:
+def analytic_cameras() -> dict[str, tuple[np.ndarray, float]]:
+    """name -> (c2w, vertical fov in degrees) for the analytic city."""
+    return {name: (vs.look_at(eye, target), 50.0) for name, (eye, target) in CAMERAS.items()}
+
+
+def scene_cameras(scene: Path) -> dict[str, tuple[np.ndarray, float]]:
+    """A packaged run's scene: its default camera (the first held-out view) and the far camera of
+    workers.viewer_check (beyond the first handover distance)."""
+    from workers import viewer_check as vc
+
+    man = json.loads((scene / "manifest.json").read_text())
+    view = vc.eval_views(None, man, 1, 1.0)[0]
+    out = {"held-out view": (view.c2w, math.degrees(2 * math.atan(view.height / (2 * view.fy))))}
+    far = vc.far_view(man, view, view.width, view.height)
+    if far is not None:
+        out["far (coarse level)"] = (far.c2w, math.degrees(2 * math.atan(far.height / (2 * far.fy))))
+    return out
+
+
+def run_bench(scenes: list[tuple[Path, dict]], sizes, frames: int, exact: bool) -> dict:
     load0 = os.getloadavg()[0]
     from playwright.sync_api import sync_playwright
 
     from orchestrator.serve import serve
 
-    srv = serve(scene, "127.0.0.1", 0)
     rows = []
     meta = {}
-    try:
-        with sync_playwright() as p:
-            b = _launch(p)
-            meta["chromium"] = b.version
-            for w, h in sizes:
-                for filt in ([False, True] if exact else [False]):
-                    page, info = _open(b, srv.url, w, h, "&hud=0" + ("&exact_filter=1" if filt else ""))
-                    meta["gl"] = gl_renderer(page)
-                    meta["accum"] = info["accumFormat"]
-                    for name, (eye, target) in CAMERAS.items():
-                        k = vs.intrinsics(w, h, 50.0)
-                        t0 = time.perf_counter()
-                        st = page.evaluate("([p, k]) => { window.cityweb.setCamera(p, k); return window.cityweb.renderOnce(); }",
-                                           [vs.look_at(eye, target).tolist(), k])
-                        first = time.perf_counter() - t0
-                        r = page.evaluate("(n) => window.cityweb.benchmark(n)", frames)
-                        rows.append({"camera": name, "w": w, "h": h, "exact_filter": filt, "blocks": len(st["drawn"]),
-                                     "levels": st["levelsDrawn"], "resident_mb": st["residentBytes"] / 2 ** 20,
-                                     "fetched_mb": st["bytesFetched"] / 2 ** 20, "first_s": first, **r})
-                        print(json.dumps(rows[-1]), file=sys.stderr)
-                    page.close()
-            b.close()
-    finally:
-        srv.shutdown()
-        srv.server_close()
+    with sync_playwright() as p:
+        b = _launch(p)
+        meta["chromium"] = b.version
+        for scene, cameras in scenes:
+            srv = serve(scene, "127.0.0.1", 0)
+            try:
+                for w, h in sizes:
+                    for filt in ([False, True] if exact else [False]):
+                        page, info = _open(b, srv.url, w, h, "&hud=0" + ("&exact_filter=1" if filt else ""))
+                        meta["gl"] = gl_renderer(page)
+                        meta["accum"] = info["accumFormat"]
+                        for name, (c2w, fov) in cameras.items():
+                            k = vs.intrinsics(w, h, fov)
+                            t0 = time.perf_counter()
+                            st = page.evaluate("([p, k]) => { window.cityweb.setCamera(p, k); "
+                                               "return window.cityweb.renderOnce(); }", [c2w.tolist(), k])
+                            first = time.perf_counter() - t0
+                            r = page.evaluate("(n) => window.cityweb.benchmark(n)", frames)
+                            rows.append({"scene": scene.name, "camera": name, "w": w, "h": h, "exact_filter": filt,
+                                         "blocks": len(st["drawn"]), "levels": st["levelsDrawn"],
+                                         "resident_mb": st["residentBytes"] / 2 ** 20,
+                                         "fetched_mb": st["bytesFetched"] / 2 ** 20, "first_s": first, **r})
+                            print(json.dumps(rows[-1]), file=sys.stderr)
+                        page.close()
+            finally:
+                srv.shutdown()
+                srv.server_close()
+        b.close()
     meta["load"] = (load0, os.getloadavg()[0])
     return {"rows": rows, **meta}
 
 
-def section(res: dict, scene: Path, frames: int) -> str:
+def _describe(scene: Path) -> str:
     man = json.loads((scene / "manifest.json").read_text())
-    nb = man["totals"]["blocks"]
     s0 = man["blocks"][0]
+    return (f"`{scene.name}` ({man['totals']['blocks']} blocks, {len(man['levels'])} levels, "
+            f"S={s0['sparse_grid_resolution']}, T={s0['triplane_resolution']}, "
+            f"{man['totals']['bytes'] / 2 ** 20:.1f} MB)")
+
+
+def section(res: dict, scenes: list[Path], frames: int) -> str:
     try:
         cpu = subprocess.run(["nproc"], capture_output=True, text=True).stdout.strip()
     except OSError:
@@ -133,18 +161,17 @@ def section(res: dict, scene: Path, frames: int) -> str:
         f"{res.get('chromium', '?')} through Playwright, WebGL2 on **{res.get('gl', '?')}** (SwiftShader: the GPU is "
         f"emulated on the CPU, {cpu} cores shared with other jobs: load average "
         f"{res.get('load', (0, 0))[0]:.1f} at the start, {res.get('load', (0, 0))[1]:.1f} at the end; {platform.machine()}), accumulation targets "
-        f"{res.get('accum', '?')}. Scene: `{scene.name}` ({nb} blocks, 2 levels, S={s0['sparse_grid_resolution']}, "
-        f"T={s0['triplane_resolution']}). A frame = LOD cut + visibility order + one ray-march pass per drawn block "
+        f"{res.get('accum', '?')}. Scenes: {'; '.join(_describe(sc) for sc in scenes)}. A frame = LOD cut + visibility order + one ray-march pass per drawn block "
         f"blended front to back + the deferred-MLP pass + blit, timed until a 1-pixel readback returns; median and "
         f"min of {frames} frames after every needed block is resident (deterministic: no jitter). `first` is the "
         f"first frame of that camera including fetching, decoding and uploading its blocks.",
         "",
-        "| camera | canvas | filtering | blocks drawn (by level) | resident MB | median ms | min ms | fps (median) | first s |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| scene | camera | canvas | filtering | blocks drawn (by level) | resident MB | median ms | min ms | fps (median) | first s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in res["rows"]:
         lv = ", ".join(f"L{k}: {v}" for k, v in sorted(r["levels"].items()))
-        lines.append(f"| {r['camera']} | {r['w']}x{r['h']} | {'exact (texelFetch)' if r['exact_filter'] else 'hardware'} "
+        lines.append(f"| {r['scene']} | {r['camera']} | {r['w']}x{r['h']} | {'exact (texelFetch)' if r['exact_filter'] else 'hardware'} "
                      f"| {r['blocks']} ({lv}) | {r['resident_mb']:.2f} | {r['medianMs']:.1f} | {r['minMs']:.1f} "
                      f"| {1000 / r['medianMs']:.1f} | {r['first_s']:.2f} |")
     lines += [
@@ -206,7 +233,10 @@ def screenshots(scene: Path, out: Path, w: int = 640, h: int = 400) -> list[Path
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--scene", type=Path, help="packaged scene folder (default: build the demo into runs/viewer-demo)")
+    ap.add_argument("--scene", type=Path, action="append", default=[],
+                    help="a packaged run's scene folder, timed at its held-out and far cameras (repeatable; "
+                         f"default: {TRAINED.relative_to(ROOT)} when it exists); the analytic city "
+                         "(runs/viewer-demo) is always timed")
     ap.add_argument("--sizes", default="160x120,320x240", help="canvas sizes WxH, comma separated")
     ap.add_argument("--frames", type=int, default=5, help="timed frames per (camera, size)")
     ap.add_argument("--exact", action="store_true", help="also time exact (texelFetch) filtering")
@@ -218,13 +248,14 @@ def main(argv=None) -> int:
         return 2
     if args.screenshots:
         # the screenshots use a finer bake of the same city (S=64, T=128)
-        scene = args.scene or demo_scene(ROOT / "runs" / "viewer-demo-hires", S=64, T=128, rays_side=32)
-        screenshots(scene, args.screenshots)
+        screenshots(demo_scene(ROOT / "runs" / "viewer-demo-hires", S=64, T=128, rays_side=32), args.screenshots)
         return 0
-    scene = args.scene or demo_scene(ROOT / "runs" / "viewer-demo")
+    trained = args.scene or ([TRAINED] if (TRAINED / "manifest.json").exists() else [])
+    scenes = [(demo_scene(ROOT / "runs" / "viewer-demo"), analytic_cameras())]
+    scenes += [(sc, scene_cameras(sc)) for sc in trained]
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
-    res = run_bench(scene, sizes, args.frames, args.exact)
-    text = section(res, scene, args.frames)
+    res = run_bench(scenes, sizes, args.frames, args.exact)
+    text = section(res, [sc for sc, _ in scenes], args.frames)
     print(text)
     if args.write:
         write_section(text)

@@ -21,6 +21,7 @@ import torch
 
 from citymath.contraction import uncontract
 from workers import bake
+from workers.viewer_check import look_at  # noqa: F401  (the cameras of the tests and benchmarks)
 
 BOXES = [  # x0, x1, y0, y1, height, rgb
     (-0.7, 0.5, -1.3, -0.4, 0.9, (0.85, 0.25, 0.2)),
@@ -155,19 +156,6 @@ def demo_mlp(seed: int = 0, hidden: int = 16) -> dict:
     return {"0_weights": w0.tolist(), "0_bias": g.normal(0, 0.2, hidden).tolist(),
             "1_weights": w1.tolist(), "1_bias": g.normal(0, 0.2, hidden).tolist(),
             "2_weights": w2.tolist(), "2_bias": (g.normal(0, 0.2, 3) - 2.6).tolist()}
-
-
-def look_at(eye, target) -> np.ndarray:
-    """OpenCV camera-to-world 3x4 (x right, y down, z forward), world z up."""
-    eye, target = np.asarray(eye, float), np.asarray(target, float)
-    f = target - eye
-    f /= np.linalg.norm(f)
-    r = np.cross(f, [0.0, 0.0, 1.0])
-    if np.linalg.norm(r) < 1e-9:  # looking straight down: any right vector
-        r = np.array([1.0, 0.0, 0.0])
-    r /= np.linalg.norm(r)
-    d = np.cross(f, r)
-    return np.concatenate([np.stack([r, d, f], axis=1), eye[:, None]], axis=1)
 
 
 def intrinsics(width: int, height: int, fov_y_deg: float = 50.0) -> dict:

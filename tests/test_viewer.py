@@ -19,7 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-CHROMIUM = "/usr/bin/chromium"
+from workers.viewer_check import CHROME_ARGS, chromium_path
+
+CHROMIUM = chromium_path()
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -32,9 +34,6 @@ from bench import viewer_scene as vs  # noqa: E402
 from citymath import baked_render as br  # noqa: E402
 from citymath.geometry import visibility_order  # noqa: E402
 
-CHROME_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-               "--disable-background-networking", "--disable-component-update", "--disable-sync",
-               "--no-first-run", "--disable-quic"]
 W, H = 64, 48
 K = vs.intrinsics(W, H, 50.0)
 CAMERAS = {  # name: (eye, target); levels the LOD rule must pick

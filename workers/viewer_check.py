@@ -185,7 +185,8 @@ def _psnr(a: np.ndarray, b: np.ndarray) -> float:
 
 
 class Browser:
-    """One headless Chromium page on the served site; ``render`` returns stats and the float image."""
+    """One headless Chromium page on the served site: ``draw`` renders a view and returns the viewer's
+    frame stats, ``pixels`` reads the float image back."""
 
     def __init__(self, url: str, width: int, height: int, hud: bool = False):
         from playwright.sync_api import sync_playwright
@@ -297,19 +298,19 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     rows = []
     with site_server(site, inputs["viewer"]) as url:
         w, h = views[0].width, views[0].height
-        br_ = Browser(url, w, h)
+        page = Browser(url, w, h)
         try:
-            meta = {"chromium": br_.browser.version, "gl": br_.gl(), "accum": br_.info["accumFormat"]}
+            meta = {"chromium": page.browser.version, "gl": page.gl(), "accum": page.info["accumFormat"]}
             for v in views:
                 if (v.width, v.height) != (w, h):
                     v = v.resized(w, h)  # one canvas size for the page
                 t0 = time.perf_counter()
-                st = br_.draw(v)
+                st = page.draw(v)
                 first = time.perf_counter() - t0
                 if not st["complete"]:
                     raise RuntimeError(f"viewer_check: view {v.name}: the frame is incomplete ({st})")
-                img = br_.pixels()
-                ms = br_.frame_ms()
+                img = page.pixels()
+                ms = page.frame_ms()
                 ids = [d["id"] for d in st["drawn"]]
                 sel = [blocks[index[i]] for i in ids]
                 ref = br.render_camera(sel, v.K(), v.c2w, v.width, v.height, package.scene_mlp(manifest, sel),
@@ -331,7 +332,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
                 print(f"viewer_check {v.name}: {len(ids)} blocks, browser vs reference {row['psnr']:.1f} dB, "
                       f"first frame {first:.2f} s, frame {ms:.0f} ms", file=sys.stderr, flush=True)
         finally:
-            br_.close()
+            page.close()
         shots = screenshots(url, manifest, views[0], recipe.screenshot_size, out / "screenshots")
     write_json(out / "browser_vs_reference.json", {"views": rows, **meta, "psnr_min": recipe.psnr_min})
     worst = min(rows, key=lambda r: r["psnr"])
@@ -341,7 +342,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
                            "from citymath.baked_render.lod_cut")
     if worst["psnr"] < recipe.psnr_min:
         raise CheckFailed(f"viewer_check: view {worst['view']}: browser vs reference {worst['psnr']:.2f} dB "
-                           f"< psnr_min {recipe.psnr_min} (see views/ in the stage output)")
+                           f"< psnr_min {recipe.psnr_min} (python -m workers.viewer_check keeps the compared images)")
     return {"views": len(rows), "psnr_min_view": worst["psnr"],
             "psnr_mean": float(np.mean([r["psnr"] for r in rows])),
             "frame_ms_median": float(np.median([r["frame_ms"] for r in rows])),
