@@ -112,8 +112,10 @@ def execute(store_url: str, stage_name: str, recipe: dict, inputs: dict[str, str
     t0 = time.time()
     try:
         with monitor.watch_log(out / "log.jsonl", name):
-            metrics = stage.run(rec, folders, out, ckpt=store.checkpointer(key)) or {}
+            ckpt = store.checkpointer(key, claim=True)  # fences any older attempt still running
+            metrics = stage.run(rec, folders, out, ckpt=ckpt) or {}
         wall = time.time() - t0
+        ckpt.check()  # an attempt that was taken over records nothing
         digest = store.put_tree(out)
         store.put_action(key, digest, metrics=metrics, wall_s=wall, ray_task_id=_task_id())
         return {"digest": digest, "metrics": metrics, "wall_s": wall, "node_id": _node_id(),

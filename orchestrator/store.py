@@ -9,7 +9,9 @@ Layout under the store root (Bazel's remote cache split into blobs and action re
                            ray_task_id, created}
     runs/<run_id>.json     run records: state, meta, every node with its state, key and outputs
     refs/<name>.json       names of runs ("paper", "last-good"): named runs are gc roots
-    checkpoints/<key>/     step_NNNNNNNNNNNN.json pointers to checkpoint trees of a running stage
+    checkpoints/<key>/     eEEEEEE_step_NNNNNNNNNNNN.json pointers to checkpoint trees of a running
+                           stage, written by attempt epoch E; claim_EEEEEE_<token>.json: the
+                           attempts that claimed the key (the newest one fences the others)
     tmp/                   partial writes; only ever renamed into place, stale ones swept by gc
     quarantine/            objects and records that failed verification, kept for inspection
     cache/                 (local backend) materialized read-only trees, disposable
@@ -104,6 +106,11 @@ class CorruptObject(StoreError):
         self.quarantined = quarantined
         where = f"; moved to {quarantined}" if quarantined else ""
         super().__init__(f"object {digest} is corrupt ({detail}){where}")
+
+
+class Fenced(StoreError):
+    """A newer attempt of the same stage claimed its checkpoints: this attempt (an orphan of a lost
+    node or a killed driver) must stop writing."""
 
 
 class StoreNotShared(StoreError):
@@ -920,9 +927,10 @@ class Store:
         return out
 
     # ---------------------------------------------------------------- checkpoints
-    def checkpointer(self, key: str, keep: int = 2) -> "StoreCheckpointer":
-        """A ``workers.common.Checkpointer`` for the stage whose action key is ``key``."""
-        return StoreCheckpointer(self, key, keep)
+    def checkpointer(self, key: str, keep: int = 2, claim: bool = False) -> "StoreCheckpointer":
+        """A ``workers.common.Checkpointer`` for the stage whose action key is ``key``; ``claim``:
+        this is a new attempt, which fences every earlier one (``StoreCheckpointer``)."""
+        return StoreCheckpointer(self, key, keep, claim)
 
     # ---------------------------------------------------------------- gc
     def gc(self, roots: Roots = Roots(), grace_s: float = 24 * 3600.0, dry_run: bool = False) -> GcReport:
@@ -1085,38 +1093,82 @@ class StoreCheckpointer:
     writes a small pointer record atomically, so a crash mid-save leaves the previous checkpoint
     intact. ``latest`` materializes the newest pointer's tree read-only and falls back to the
     one before if that tree turns out corrupt or missing: that is why two are kept.
+
+    Fencing: a task attempt opens its checkpointer with ``claim=True``, which takes the next epoch
+    (one above every epoch seen in the folder) and writes a claim. Pointers carry their writer's
+    epoch. An attempt whose claim is no longer the newest (a worker orphaned by a lost node or a
+    killed driver, still running beside its retry) gets ``Fenced`` from ``save`` and ``check``
+    instead of overwriting or pruning the retry's checkpoints; ``latest`` and ``steps`` see only
+    epochs up to the reader's own, so a retry resumes from the newest progress of any earlier
+    attempt. Claims are ordered by (epoch, token): two attempts that race for one epoch still
+    agree on which one is newer.
     """
 
-    def __init__(self, store: Store, key: str, keep: int = 2):
+    _POINTER = re.compile(r"(?:e(\d+)_)?step_(\d+)\.json")
+    _CLAIM = re.compile(r"claim_(\d+)_([0-9a-f]+)\.json")
+
+    def __init__(self, store: Store, key: str, keep: int = 2, claim: bool = False):
         if not is_digest(key):
             raise ValueError(f"checkpointer key must be an action key (digest), got {key!r}")
         if keep < 1:
             raise ValueError("keep must be >= 1")
         self.store, self.key, self.keep = store, key, keep
         self._dir = f"checkpoints/{key}"
+        pointers, claims = self._scan()
+        self.epoch = max([p[0] for p in pointers] + [c[0] for c in claims], default=0)
+        self.token = ""
+        if claim:
+            self.epoch += 1
+            self.token = uuid.uuid4().hex
+            rec = {"format": "cityweb.claim/1", "key": key, "epoch": self.epoch, "host": store._host,
+                   "pid": os.getpid(), "created": _now()}
+            store._io.write_atomic(f"{self._dir}/claim_{self.epoch:06d}_{self.token}.json", _json(rec))
+
+    def _scan(self) -> tuple[list[tuple[int, int, str]], list[tuple[int, str]]]:
+        """(epoch, step, file name) of every pointer (files without an epoch: 0) and (epoch, token)
+        of every claim in the folder."""
+        pointers, claims = [], []
+        for name in self.store._io.listdir(self._dir):
+            if m := self._POINTER.fullmatch(name):
+                pointers.append((int(m.group(1) or 0), int(m.group(2)), name))
+            elif m := self._CLAIM.fullmatch(name):
+                claims.append((int(m.group(1)), m.group(2)))
+        return pointers, claims
+
+    @staticmethod
+    def _name(epoch: int, step: int) -> str:
+        return f"e{epoch:06d}_step_{step:012d}.json"
+
+    def _visible(self) -> list[tuple[int, int, str]]:
+        """(step, epoch, file name) of the pointers this attempt may read, oldest first."""
+        return sorted((st, e, name) for e, st, name in self._scan()[0] if e <= self.epoch)
+
+    def check(self) -> None:
+        """Raise ``Fenced`` when a newer attempt has claimed this key."""
+        newest = max(self._scan()[1], default=None)
+        if newest is not None and newest > (self.epoch, self.token):
+            raise Fenced(f"checkpoints of {self.key}: attempt epoch {newest[0]} took over from epoch "
+                         f"{self.epoch}; this attempt stops")
 
     def steps(self) -> list[int]:
-        """Saved steps, oldest first."""
-        out = []
-        for name in self.store._io.listdir(self._dir):
-            m = re.fullmatch(r"step_(\d+)\.json", name)
-            if m:
-                out.append(int(m.group(1)))
-        return sorted(out)
+        """Saved steps visible to this attempt, oldest first."""
+        return sorted({st for st, _, _ in self._visible()})
 
     def save(self, step: int, folder: Path) -> None:
         if isinstance(step, bool) or not isinstance(step, int) or step < 0:
             raise ValueError(f"checkpoint step must be a non-negative int, got {step!r}")
+        self.check()
         tree = self.store.put_tree(folder)
         rec = {"format": "cityweb.checkpoint/1", "key": self.key, "step": step, "tree": tree,
-               "created": _now(), "host": self.store._host}
-        self.store._io.write_atomic(f"{self._dir}/step_{step:012d}.json", _json(rec))
-        for old in self.steps()[:-self.keep]:
-            self.store._io.remove(f"{self._dir}/step_{old:012d}.json")
+               "epoch": self.epoch, "created": _now(), "host": self.store._host}
+        self.store._io.write_atomic(f"{self._dir}/{self._name(self.epoch, step)}", _json(rec))
+        self.check()  # taken over while saving: leave the pruning to the newer attempt
+        for _, _, name in self._visible()[:-self.keep]:
+            self.store._io.remove(f"{self._dir}/{name}")
 
     def latest(self) -> Path | None:
-        for step in reversed(self.steps()):
-            rel = f"{self._dir}/step_{step:012d}.json"
+        for step, _, name in reversed(self._visible()):
+            rel = f"{self._dir}/{name}"
             try:
                 tree = json.loads(self.store._io.read_bytes(rel))["tree"]
                 return self.store.materialize(tree)

@@ -3,6 +3,7 @@ checkpoints and the fsspec (memory://) backend."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import stat
@@ -468,7 +469,53 @@ def test_checkpointer_save_latest_keep(store, tmp_path):
 
 def _pointer_tree(store, key, step):
     import json
-    return json.loads(store._io.read_bytes(f"checkpoints/{key}/step_{step:012d}.json"))["tree"]
+    return json.loads(store._io.read_bytes(f"checkpoints/{key}/e000000_step_{step:012d}.json"))["tree"]
+
+
+def test_checkpoint_fencing_stops_an_orphaned_attempt(store, tmp_path):
+    """A retry claims the key while the first attempt lives on (its node was lost, not dead): the
+    retry resumes from the orphan's progress, the orphan can no longer save, prune or record."""
+    from orchestrator.store import Fenced
+
+    key = key_of("train_block[fenced]")
+    f = {n: make_folder(tmp_path / n, {"model.bin": n.encode()}) for n in ("a10", "a30", "b20", "b30", "b40")}
+    first = store.checkpointer(key, claim=True)
+    first.save(10, f["a10"])
+    retry = store.checkpointer(key, claim=True)
+    assert retry.epoch == first.epoch + 1
+    assert read_folder(retry.latest()) == {"model.bin": b"a10"}
+    retry.save(20, f["b20"])
+    with pytest.raises(Fenced, match="took over"):
+        first.save(30, f["a30"])
+    with pytest.raises(Fenced):
+        first.check()
+    retry.check()
+    assert retry.steps() == [10, 20] and read_folder(retry.latest()) == {"model.bin": b"b20"}
+    retry.save(30, f["b30"])
+    retry.save(40, f["b40"])
+    assert retry.steps() == [30, 40]  # the retry prunes the orphan's pointers too
+    # a later reader (no claim) sees the newest epoch's checkpoints; two racing claims of one
+    # epoch are ordered by their tokens: exactly one of them is fenced
+    assert read_folder(store.checkpointer(key).latest()) == {"model.bin": b"b40"}
+    x, y = store.checkpointer(key, claim=True), store.checkpointer(key, claim=True)
+    assert y.epoch == x.epoch + 1
+    x.epoch, x.token = y.epoch, "0" * 32  # as if both had read the folder before either claimed
+    with pytest.raises(Fenced):
+        x.check()
+    y.check()
+
+
+def test_checkpointer_reads_pointers_without_an_epoch(store, tmp_path):
+    """Pointers written before fencing (``step_N.json``) are epoch 0: read, resumed, pruned."""
+    key = key_of("train_block[old]")
+    tree = store.put_tree(make_folder(tmp_path / "old", {"model.bin": b"old"}))
+    store._io.write_atomic(f"checkpoints/{key}/step_{5:012d}.json",
+                           json.dumps({"tree": tree, "step": 5}).encode())
+    ck = store.checkpointer(key, claim=True)
+    assert ck.steps() == [5] and read_folder(ck.latest()) == {"model.bin": b"old"}
+    ck.save(6, make_folder(tmp_path / "n6", {"model.bin": b"6"}))
+    ck.save(7, make_folder(tmp_path / "n7", {"model.bin": b"7"}))
+    assert ck.steps() == [6, 7] and store._io.size(f"checkpoints/{key}/step_{5:012d}.json") is None
 
 
 def test_checkpointer_refuses_bad_arguments(store, tmp_path):
