@@ -1,11 +1,15 @@
 """Typed recipes: unknown keys and wrong types are one-line errors naming the key."""
 
+import importlib
+import subprocess
+import sys
 from dataclasses import dataclass
 from typing import Literal
 
 import pytest
 
-from workers.common import BadInput, FolderCheckpointer, describe, doc, parse, to_dict
+from workers.common import (BadInput, FolderCheckpointer, cli_result, describe, doc, empty_output, load_recipe, parse,
+                            staged, to_dict)
 
 
 @dataclass(frozen=True)
@@ -66,3 +70,57 @@ def test_folder_checkpointer_keeps_latest(tmp_path):
         ck.save(step, src)
     assert (ck.latest() / "state.txt").read_text() == "15"
     assert len(list((tmp_path / "ck").iterdir())) == 2
+
+
+def test_load_recipe_file_section_sets_and_flags(tmp_path):
+    run_config = tmp_path / "run.yaml"
+    run_config.write_text("name: demo\ntrain:\n  steps: 7\n  inner: {rate: 0.25}\n")
+    o = load_recipe(Outer, run_config, ["inner.rate=2", "grid=[3, 1]"], section="train", extra={"name": "x", "mode": None})
+    assert (o.steps, o.inner.rate, o.grid, o.name, o.mode) == (7, 2.0, (3, 1), "x", "a")
+    with pytest.raises(BadInput, match=r"run.yaml.train: unknown key"):  # no section: the whole file is the recipe
+        load_recipe(Outer, run_config)
+    for sets, message in ((["steps"], "expected KEY=VALUE"), (["steps=ten"], "recipe.steps: expected an integer"),
+                          (["steps=3", "steps.deep=1"], "steps is not a mapping"),
+                          (["steps=[1"], "value is not valid YAML")):
+        with pytest.raises(BadInput, match=message):
+            load_recipe(Outer, None, sets)
+    (tmp_path / "list.yaml").write_text("- 1\n")
+    (tmp_path / "bad.yaml").write_text("a: [\n")
+    for name, message in (("list.yaml", "expected a mapping"), ("bad.yaml", "not valid YAML"),
+                          ("none.yaml", "cannot read recipe")):
+        with pytest.raises(BadInput, match=message):
+            load_recipe(Outer, tmp_path / name)
+
+
+def test_empty_output_staged_and_cli_result(tmp_path, capsys):
+    assert empty_output(tmp_path / "a" / "b").is_dir()
+    (tmp_path / "a" / "b" / "f").write_text("x")
+    with pytest.raises(BadInput, match="not empty"):
+        empty_output(tmp_path / "a" / "b")
+    with pytest.raises(RuntimeError):
+        with staged(tmp_path / "s") as tmp:
+            (tmp / "half").write_text("written")
+            raise RuntimeError("the stage died")
+    assert not (tmp_path / "s").exists() and [p.name for p in tmp_path.iterdir()] == ["a"]  # nothing half-done
+    with staged(tmp_path / "s") as tmp:
+        (tmp / "done").write_text("ok")
+    assert (tmp_path / "s" / "done").read_text() == "ok"
+    assert cli_result(lambda: {"b": 2, "a": 1}) == 0 and capsys.readouterr().out == '{"a": 1, "b": 2}\n'
+
+    def bad():
+        raise BadInput("x.yaml: steps: expected > 0")
+    assert cli_result(bad) == 2 and capsys.readouterr().err == "error: x.yaml: steps: expected > 0\n"
+
+
+STAGES = ["synth", "ingest", "partition", "train_block", "lod_distill", "refine", "bake", "package", "viewer_check"]
+
+
+@pytest.mark.parametrize("stage", STAGES)
+def test_every_stage_has_a_standalone_cli_with_recipe_flags(stage):
+    """``python -m workers.X --help`` for every stage, with the shared recipe flags and its keys."""
+    out = subprocess.run([sys.executable, "-m", f"workers.{stage}", "--help"], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "--recipe FILE, --config FILE" in out.stdout and "--set KEY=VALUE" in out.stdout
+    mod = importlib.import_module(f"workers.{stage}")
+    assert all(f"{name} (" in out.stdout for name in mod.Recipe.__dataclass_fields__)

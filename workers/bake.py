@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import math
 import sys
 import time
@@ -54,7 +53,8 @@ import torch
 
 from citymath import baked_render as br
 from citymath.contraction import uncontract, world_step
-from workers.common import BadInput, Checkpointer, describe, doc, parse, read_json, to_dict, write_json
+from workers.common import (BadInput, Checkpointer, add_recipe_args, cli_result, describe, doc, empty_output,
+                            load_recipe, read_json, write_json)
 
 STAGE = "bake"
 VERSION = 1
@@ -855,44 +855,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--submodel", required=True, help="submodel folder (model.safetensors, model.json)")
     p.add_argument("--scene", required=True, help="scene folder (ingest)")
     p.add_argument("--partition", required=True, help="partition folder")
-    p.add_argument("--recipe", help="YAML/JSON file with recipe keys")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a recipe key")
+    add_recipe_args(p, "bake")
     args = p.parse_args(argv)
-    try:
-        recipe = load_recipe(args.recipe, args.set)
-        out = Path(args.out)
-        if out.exists() and (not out.is_dir() or any(out.iterdir())):
-            raise BadInput(f"{out}: output folder is not empty")
-        out.mkdir(parents=True, exist_ok=True)
-        metrics = run(recipe, {"submodel": Path(args.submodel), "scene": Path(args.scene),
-                               "partition": Path(args.partition)}, out)
-    except BadInput as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps(metrics, sort_keys=True))
-    return 0
-
-
-def load_recipe(path: str | None, sets: list[str], cls: type = Recipe, where: str = "bake"):
-    """Recipe from an optional YAML/JSON file plus ``KEY=VALUE`` overrides (values parsed as YAML)."""
-    import yaml
-
-    data: dict[str, Any] = {}
-    if path:
-        try:
-            data = yaml.safe_load(Path(path).read_text()) or {}
-        except FileNotFoundError:
-            raise BadInput(f"{path}: recipe file not found") from None
-        except yaml.YAMLError as e:
-            raise BadInput(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
-        if not isinstance(data, dict):
-            raise BadInput(f"{path}: expected a mapping of recipe keys")
-    for s in sets:
-        if "=" not in s:
-            raise BadInput(f"--set {s!r}: expected KEY=VALUE")
-        k, v = s.split("=", 1)
-        data[k.strip()] = yaml.safe_load(v)
-    return parse(cls, data, where)
+    return cli_result(lambda: run(load_recipe(Recipe, args.recipe, args.set, "bake", section="bake"),
+                                  {"submodel": Path(args.submodel), "scene": Path(args.scene),
+                                   "partition": Path(args.partition)}, empty_output(args.out)))
 
 
 if __name__ == "__main__":

@@ -8,11 +8,14 @@ checkpointer; standalone runs use plain folders (``FolderCheckpointer``).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import os
 import shutil
+import sys
+import tempfile
 import types
 import typing
 from pathlib import Path
@@ -124,6 +127,95 @@ def parse(cls: type[T], data: dict[str, Any] | None, where: str = "") -> T:
         except BadInput as e:
             raise BadInput(f"{where + ': ' if where else ''}{e}") from None
     return obj
+
+
+def load_recipe(cls: type[T], path: str | os.PathLike | None = None, sets: typing.Iterable[str] = (),
+                where: str = "recipe", section: str | None = None, extra: dict[str, Any] | None = None) -> T:
+    """A stage CLI's recipe: an optional YAML/JSON file of recipe keys (or a run config, whose
+    ``section`` is used: ``train`` for train_block), then ``--set KEY=VALUE`` overrides (dotted keys
+    reach nested recipes, values are YAML: ``--set capture.circles=2``), then ``extra`` (flags).
+
+    Example: ``load_recipe(Recipe, None, ["steps=ten"], "train")`` raises
+    ``BadInput("train.steps: expected an integer, got 'ten'")``."""
+    import yaml
+
+    data: dict[str, Any] = {}
+    if path is not None:
+        try:
+            loaded = yaml.safe_load(Path(path).read_text())
+        except OSError as e:
+            raise BadInput(f"{path}: cannot read recipe ({e.strerror})") from None
+        except yaml.YAMLError as e:
+            raise BadInput(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+        if loaded is not None and not isinstance(loaded, dict):
+            raise BadInput(f"{path}: expected a mapping of recipe keys")
+        data = dict(loaded or {})
+        if section is not None and isinstance(data.get(section), dict):
+            data = dict(data[section])
+        where = str(path)
+    for item in sets:
+        if "=" not in item:
+            raise BadInput(f"--set {item}: expected KEY=VALUE (e.g. steps=100)")
+        key, value = item.split("=", 1)
+        *parents, leaf = key.strip().split(".")
+        node = data
+        for part in parents:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise BadInput(f"--set {item}: {part} is not a mapping")
+        try:
+            node[leaf] = yaml.safe_load(value)
+        except yaml.YAMLError as e:
+            raise BadInput(f"--set {item}: value is not valid YAML ({str(e).splitlines()[0]})") from None
+    data.update({k: v for k, v in (extra or {}).items() if v is not None})
+    return parse(cls, data, where)
+
+
+def add_recipe_args(ap, section: str | None = None) -> None:
+    """A stage CLI's recipe flags: ``--recipe FILE`` (alias ``--config``; a run config works, its
+    ``section`` is used) and repeatable ``--set KEY=VALUE``; read them with ``load_recipe``."""
+    also = f" (a run config works: its '{section}' section is used)" if section else ""
+    ap.add_argument("--recipe", "--config", dest="recipe", metavar="FILE", help=f"YAML/JSON file of recipe keys{also}")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a recipe key (dotted keys reach nested recipes; values are YAML; repeatable)")
+
+
+def empty_output(out: str | os.PathLike) -> Path:
+    """The output folder of a stage CLI: created, and refused if it already holds something."""
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise BadInput(f"{out}: output folder is not empty")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+@contextlib.contextmanager
+def staged(out: Path) -> typing.Iterator[Path]:
+    """A temporary folder beside ``out`` whose contents become ``out`` only if the block succeeds."""
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise BadInput(f"{out}: output folder must be empty")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        yield tmp
+        out.mkdir(exist_ok=True)
+        for p in sorted(tmp.iterdir()):
+            os.replace(p, out / p.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def cli_result(body: typing.Callable[[], dict]) -> int:
+    """Run a stage CLI's body: its metrics as one JSON line and exit 0, or ``error: <line>`` on
+    stderr and exit 2 for bad input."""
+    try:
+        metrics = body()
+    except BadInput as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(metrics, sort_keys=True))
+    return 0
 
 
 def to_dict(obj: Any) -> Any:

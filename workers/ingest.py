@@ -60,23 +60,20 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import json
 import math
 import os
 import shutil
-import sys
-import tempfile
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Literal
+from typing import Any, Literal
 
 import numpy as np
 
 import OpenImageIO as oiio  # noqa: I001  (OpenImageIO must be imported before pycolmap)
 import pycolmap
 
-from workers.common import BadInput, Checkpointer, describe, doc, parse, read_json, to_dict, write_json
+from workers.common import (BadInput, Checkpointer, add_recipe_args, cli_result, describe, doc, load_recipe, read_json, staged, to_dict,
+                            write_json)
 
 STAGE = "ingest"
 VERSION = 1
@@ -873,23 +870,6 @@ def _split(names: list[str], recipe: Recipe, source: Path, model_file: str) -> t
 # stage
 
 
-@contextmanager
-def staged(out: Path) -> Iterator[Path]:
-    """A temporary folder beside ``out`` whose contents become ``out`` only if the block succeeds."""
-    out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise BadInput(f"{out}: output folder must be empty")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
-        yield tmp
-        out.mkdir(exist_ok=True)
-        for p in sorted(tmp.iterdir()):
-            os.replace(p, out / p.name)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-
-
 def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer | None = None) -> dict:
     """Read, validate and normalize ``inputs["source"]``; write the scene artifact into ``out``."""
     if "source" not in inputs:
@@ -938,29 +918,6 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
 # CLI
 
 
-def load_recipe_args(cls: type, recipe_file: str | None, sets: list[str], where: str) -> Any:
-    """Recipe from an optional YAML/JSON file plus ``key=value`` overrides (values parsed as YAML)."""
-    import yaml
-
-    data: dict = {}
-    if recipe_file:
-        try:
-            loaded = yaml.safe_load(Path(recipe_file).read_text())
-        except FileNotFoundError:
-            raise BadInput(f"{recipe_file}: recipe file not found") from None
-        except yaml.YAMLError as e:
-            raise BadInput(f"{recipe_file}: not valid YAML ({_one_line(e)})") from None
-        if not isinstance(loaded, dict):
-            raise BadInput(f"{recipe_file}: expected a mapping of recipe keys")
-        data.update(loaded)
-    for s in sets:
-        if "=" not in s:
-            raise BadInput(f"--set {s}: expected key=value")
-        k, v = s.split("=", 1)
-        data[k.strip()] = yaml.safe_load(v)
-    return parse(cls, data, where)
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m workers.ingest", formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -968,20 +925,14 @@ def main(argv: list[str] | None = None) -> int:
         epilog="recipe keys:\n" + describe(Recipe, "  "))
     ap.add_argument("--source", required=True, help="source folder (COLMAP model or transforms.json, images/)")
     ap.add_argument("--out", required=True, help="output folder (created; must be empty)")
-    ap.add_argument("--recipe", help="YAML or JSON file with recipe keys")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a recipe key")
+    add_recipe_args(ap)
     ap.add_argument("--summary", action="store_true", help="print the scene summary after the run")
     args = ap.parse_args(argv)
-    try:
-        recipe = load_recipe_args(Recipe, args.recipe, args.set, "ingest")
-        metrics = run(recipe, {"source": Path(args.source)}, Path(args.out))
-    except BadInput as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps(metrics, sort_keys=True))
-    if args.summary:
+    rc = cli_result(lambda: run(load_recipe(Recipe, args.recipe, args.set, "ingest"), {"source": Path(args.source)},
+                                Path(args.out)))
+    if rc == 0 and args.summary:
         print(summary(args.out))
-    return 0
+    return rc
 
 
 if __name__ == "__main__":

@@ -69,7 +69,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from workers.common import BadInput, Checkpointer, FolderCheckpointer, describe, doc, parse, read_json, to_dict
+from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, cli_result, describe, doc,
+                            empty_output, load_recipe, read_json, to_dict)
 from workers import refine as rf
 
 STAGE = "lod_distill"
@@ -626,28 +627,18 @@ def main(argv: list[str] | None = None) -> int:
                     help="submodel folder of child ID (every child of the block)")
     ap.add_argument("--children", type=Path, help="a folder holding <id>/ submodel folders (instead of --child)")
     ap.add_argument("--out", required=True, type=Path, help="output submodel folder (created; must be empty)")
-    ap.add_argument("--config", type=Path, help="YAML recipe")
+    add_recipe_args(ap, "lod")
     ap.add_argument("--ckpt", type=Path, help="checkpoint folder: resume from its latest checkpoint, save to it")
     args = ap.parse_args(argv)
-    try:
-        data = rf._load_yaml(args.config, "lod")
-        data["block"] = args.block
-        recipe = parse(Recipe, data, str(args.config) if args.config else "recipe")
-        kids = rf.parse_models(args.child, "--child")
-        if args.children is not None:
-            for p in sorted(Path(args.children).iterdir()):
-                if (p / "model.json").is_file():
-                    kids.setdefault(p.name, p)
-        if args.out.exists() and any(args.out.iterdir()):
-            raise BadInput(f"{args.out}: output folder is not empty")
+
+    def body() -> dict:
+        recipe = load_recipe(Recipe, args.recipe, args.set, section="lod", extra={"block": args.block})
+        kids = rf.parse_models(args.child, "--child", args.children)
         inputs = {"scene": args.scene, "partition": args.partition, **{f"child:{k}": v for k, v in kids.items()}}
         ck = FolderCheckpointer(args.ckpt) if args.ckpt else None
-        metrics = run(recipe, inputs, args.out, ck)
-    except BadInput as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps(metrics, sort_keys=True))
-    return 0
+        return run(recipe, inputs, empty_output(args.out), ck)
+
+    return cli_result(body)
 
 
 if __name__ == "__main__":

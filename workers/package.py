@@ -46,7 +46,8 @@ from typing import Any
 import numpy as np
 
 from citymath import baked_render as br
-from workers.common import BadInput, Checkpointer, describe, doc, read_json, write_json
+from workers.common import (BadInput, Checkpointer, add_recipe_args, cli_result, describe, doc, empty_output,
+                            load_recipe, read_json, write_json)
 
 STAGE = "package"
 VERSION = 1
@@ -379,13 +380,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mlp", help="folder with deferred_mlp.json (the shared deferred MLP)")
     p.add_argument("--submodel", action="append", default=[], metavar="FOLDER",
                    help="a trained submodel folder (repeatable): the report adds the trained composite")
-    p.add_argument("--recipe", help="YAML/JSON file with recipe keys")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a recipe key")
+    add_recipe_args(p, "package")
     args = p.parse_args(argv)
-    from workers.bake import load_recipe
 
-    try:
-        recipe = load_recipe(args.recipe, args.set, Recipe, "package")
+    def body() -> dict:
+        recipe = load_recipe(Recipe, args.recipe, args.set, "package", section="package")
         inputs: dict[str, Path] = {"scene": Path(args.scene), "partition": Path(args.partition)}
         for f in args.block:
             bid = read_json(Path(f) / "block.json", "block.json").get("block")
@@ -395,16 +394,9 @@ def main(argv: list[str] | None = None) -> int:
         for f in args.submodel:
             bid = read_json(Path(f) / "model.json", "model.json").get("block")
             inputs[f"submodel:{bid}"] = Path(f)
-        out = Path(args.out)
-        if out.exists() and (not out.is_dir() or any(out.iterdir())):
-            raise BadInput(f"{out}: output folder is not empty")
-        out.mkdir(parents=True, exist_ok=True)
-        metrics = run(recipe, inputs, out)
-    except BadInput as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps(metrics, sort_keys=True))
-    return 0
+        return run(recipe, inputs, empty_output(args.out))
+
+    return cli_result(body)
 
 
 if __name__ == "__main__":

@@ -38,9 +38,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import json
 import math
-import sys
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,8 +46,9 @@ from typing import Literal
 
 import numpy as np
 
-from workers.common import BadInput, Checkpointer, describe, doc, read_json, to_dict, write_json
-from workers.ingest import Scene, load_recipe_args, staged
+from workers.common import (BadInput, Checkpointer, add_recipe_args, cli_result, describe, doc, load_recipe, read_json, staged, to_dict,
+                            write_json)
+from workers.ingest import Scene
 
 STAGE = "partition"
 VERSION = 1
@@ -683,20 +682,14 @@ def main(argv: list[str] | None = None) -> int:
         epilog="recipe keys:\n" + describe(Recipe, "  "))
     ap.add_argument("--scene", required=True, help="scene folder (written by ingest)")
     ap.add_argument("--out", required=True, help="output folder (created; must be empty)")
-    ap.add_argument("--recipe", help="YAML or JSON file with recipe keys")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a recipe key")
+    add_recipe_args(ap)
     ap.add_argument("--summary", action="store_true", help="print the partition summary after the run")
     args = ap.parse_args(argv)
-    try:
-        recipe = load_recipe_args(Recipe, args.recipe, args.set, "partition")
-        metrics = run(recipe, {"scene": Path(args.scene)}, Path(args.out))
-    except BadInput as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps(metrics, sort_keys=True))
-    if args.summary:
+    rc = cli_result(lambda: run(load_recipe(Recipe, args.recipe, args.set, "partition"), {"scene": Path(args.scene)},
+                                Path(args.out)))
+    if rc == 0 and args.summary:
         print(summary(args.out))
-    return 0
+    return rc
 
 
 if __name__ == "__main__":

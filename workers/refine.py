@@ -70,8 +70,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from workers.common import BadInput, Checkpointer, FolderCheckpointer, describe, doc, parse, read_json, to_dict, \
-    write_json
+from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, cli_result, describe, doc,
+                            empty_output, load_recipe, read_json, to_dict, write_json)
 
 STAGE = "refine"
 VERSION = 1
@@ -742,7 +742,6 @@ class Refiner:
         for p in params:
             p.requires_grad_(True)
         opt = torch.optim.Adam(params, lr=r.mlp_lr, betas=(0.9, 0.99), eps=1e-15)
-        levels = list(pools)
         for s in range(r.mlp_steps):
             pool = pools[self.level_of_step(s + 1) if self.level_of_step(s + 1) in pools else 0]
             n = pool["rgb"].shape[0]
@@ -939,31 +938,18 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
 # ---------------------------------------------------------------------------------------------- CLI
 
 
-def _load_yaml(path: Path | None, section: str) -> dict:
-    if path is None:
-        return {}
-    import yaml
-
-    try:
-        data = yaml.safe_load(Path(path).read_text()) or {}
-    except OSError as e:
-        raise BadInput(f"{path}: cannot read ({e.strerror})") from None
-    except yaml.YAMLError:
-        raise BadInput(f"{path}: not valid YAML") from None
-    if not isinstance(data, dict):
-        raise BadInput(f"{path}: expected a mapping")
-    if section in data and isinstance(data[section], dict):
-        data = data[section]
-    return dict(data)
-
-
-def parse_models(items: list[str], flag: str) -> dict[str, Path]:
+def parse_models(items: list[str], flag: str, folder: Path | None = None) -> dict[str, Path]:
+    """``ID=FOLDER`` arguments, plus every ``<id>/`` submodel folder inside ``folder``."""
     out = {}
     for it in items:
         if "=" not in it:
             raise BadInput(f"{flag} {it!r}: expected ID=FOLDER")
         k, v = it.split("=", 1)
         out[k] = Path(v)
+    if folder is not None:
+        for p in sorted(Path(folder).iterdir()):
+            if (p / "model.json").is_file():
+                out.setdefault(p.name, p)
     return out
 
 
@@ -978,26 +964,18 @@ def main(argv: list[str] | None = None) -> int:
                     help="submodel folder of block ID (every block of every level)")
     ap.add_argument("--models", type=Path, help="a folder holding <id>/ submodel folders (instead of --model)")
     ap.add_argument("--out", required=True, type=Path, help="output model-set folder (created; must be empty)")
-    ap.add_argument("--config", type=Path, help="YAML recipe")
+    add_recipe_args(ap, "refine")
     ap.add_argument("--ckpt", type=Path, help="checkpoint folder: resume from its latest checkpoint, save to it")
     args = ap.parse_args(argv)
-    try:
-        recipe = parse(Recipe, _load_yaml(args.config, "refine"), str(args.config) if args.config else "recipe")
-        models = parse_models(args.model, "--model")
-        if args.models is not None:
-            for p in sorted(Path(args.models).iterdir()):
-                if (p / "model.json").is_file():
-                    models.setdefault(p.name, p)
-        if args.out.exists() and any(args.out.iterdir()):
-            raise BadInput(f"{args.out}: output folder is not empty")
+
+    def body() -> dict:
+        recipe = load_recipe(Recipe, args.recipe, args.set, section="refine")
+        models = parse_models(args.model, "--model", args.models)
         inputs = {"scene": args.scene, "partition": args.partition, **{f"model:{k}": v for k, v in models.items()}}
         ck = FolderCheckpointer(args.ckpt) if args.ckpt else None
-        metrics = run(recipe, inputs, args.out, ck)
-    except BadInput as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps(metrics, sort_keys=True))
-    return 0
+        return run(recipe, inputs, empty_output(args.out), ck)
+
+    return cli_result(body)
 
 
 if __name__ == "__main__":

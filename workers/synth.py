@@ -22,7 +22,6 @@ from __future__ import annotations
 import OpenImageIO as oiio  # noqa: F401  (must be imported before pycolmap: PNG I/O crashes otherwise)
 
 import argparse
-import json
 import math
 import shutil
 import sys
@@ -34,7 +33,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from workers.common import BadInput, describe, doc, parse, to_dict, write_json
+from workers.common import (BadInput, add_recipe_args, cli_result, describe, doc, empty_output, load_recipe, to_dict,
+                            write_json)
 
 STAGE = "synth"
 VERSION = 1
@@ -1274,43 +1274,6 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt=None) -> dict:
 # -------------------------------------------------------------------------------------------- CLI
 
 
-def _set(data: dict, item: str) -> None:
-    import yaml
-
-    if "=" not in item:
-        raise BadInput(f"--set {item}: expected KEY=VALUE (e.g. capture.circles=2)")
-    key, value = item.split("=", 1)
-    parts = key.strip().split(".")
-    node = data
-    for p in parts[:-1]:
-        node = node.setdefault(p, {})
-        if not isinstance(node, dict):
-            raise BadInput(f"--set {item}: {p} is not a mapping")
-    try:
-        node[parts[-1]] = yaml.safe_load(value)
-    except yaml.YAMLError as e:
-        raise BadInput(f"--set {item}: value is not valid YAML ({str(e).splitlines()[0]})") from None
-
-
-def load_recipe(path: str | None, sets: list[str], flags: dict[str, Any]) -> Recipe:
-    import yaml
-
-    data: dict[str, Any] = {}
-    if path:
-        try:
-            data = yaml.safe_load(Path(path).read_text()) or {}
-        except FileNotFoundError:
-            raise BadInput(f"{path}: recipe file not found") from None
-        except yaml.YAMLError as e:
-            raise BadInput(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
-        if not isinstance(data, dict):
-            raise BadInput(f"{path}: expected a mapping of recipe keys")
-    for s in sets:
-        _set(data, s)
-    data.update({k: v for k, v in flags.items() if v is not None})
-    return parse(Recipe, data, "synth")
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m workers.synth",
@@ -1318,30 +1281,22 @@ def main(argv: list[str] | None = None) -> int:
         epilog="recipe keys (YAML file or --set KEY=VALUE):\n" + describe(Recipe, "  "),
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("out", help="output folder (created; must be empty unless --overwrite)")
-    p.add_argument("--recipe", help="YAML/JSON file with recipe keys")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a recipe key, e.g. --set capture.circles=2 (repeatable)")
+    add_recipe_args(p)
     p.add_argument("--seed", type=int, help="random seed")
     p.add_argument("--sfm", action="store_true", default=None, help="estimate the poses with pycolmap's SfM")
     p.add_argument("--colmap-format", choices=["binary", "text"], help="COLMAP model format")
     p.add_argument("--overwrite", action="store_true", help="empty the output folder first")
     args = p.parse_args(argv)
-    try:
-        recipe = load_recipe(args.recipe, args.set, {"seed": args.seed, "sfm": args.sfm,
-                                                     "colmap_format": args.colmap_format})
-        recipe.validate()
+
+    def body() -> dict:
+        recipe = load_recipe(Recipe, args.recipe, args.set, "synth",
+                             extra={"seed": args.seed, "sfm": args.sfm, "colmap_format": args.colmap_format})
         out = Path(args.out)
-        if out.exists() and (not out.is_dir() or any(out.iterdir())):
-            if not args.overwrite:
-                raise BadInput(f"{out}: output folder is not empty (pass --overwrite)")
+        if args.overwrite and out.exists():
             shutil.rmtree(out) if out.is_dir() else out.unlink()
-        out.mkdir(parents=True, exist_ok=True)
-        metrics = run(recipe, {}, out)
-    except BadInput as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps(metrics, sort_keys=True))
-    return 0
+        return run(recipe, {}, empty_output(out))
+
+    return cli_result(body)
 
 
 if __name__ == "__main__":

@@ -62,8 +62,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from workers.common import BadInput, Checkpointer, FolderCheckpointer, describe, doc, parse, read_json, to_dict, \
-    write_json
+from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, cli_result, describe, doc,
+                            empty_output, load_recipe, parse, read_json, to_dict, write_json)
 
 STAGE = "train_block"
 VERSION = 1
@@ -981,39 +981,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--partition", required=True, type=Path, help="partition folder (workers.partition)")
     ap.add_argument("--block", required=True, help="block id")
     ap.add_argument("--out", required=True, type=Path, help="output submodel folder (created; must be empty)")
-    ap.add_argument("--config", type=Path, help="YAML recipe (keys above; a run config's 'train' section works)")
+    add_recipe_args(ap, "train")
     ap.add_argument("--ckpt", type=Path, help="checkpoint folder: resume from its latest checkpoint, save to it")
     ap.add_argument("--threads", type=int, help="torch threads (default: OMP_NUM_THREADS or all usable CPUs)")
     args = ap.parse_args(argv)
-    try:
-        data: dict = {}
-        if args.config is not None:
-            import yaml
 
-            try:
-                data = yaml.safe_load(args.config.read_text()) or {}
-            except OSError as e:
-                raise BadInput(f"{args.config}: cannot read ({e.strerror})") from None
-            except yaml.YAMLError:
-                raise BadInput(f"{args.config}: not valid YAML") from None
-            if not isinstance(data, dict):
-                raise BadInput(f"{args.config}: expected a mapping")
-            if "train" in data and isinstance(data["train"], dict):
-                data = data["train"]
-        data = dict(data)
-        data["block"] = args.block
-        recipe = parse(Recipe, data, str(args.config) if args.config else "recipe")
-        if args.out.exists() and any(args.out.iterdir()):
-            raise BadInput(f"{args.out}: output folder is not empty")
+    def body() -> dict:
+        recipe = load_recipe(Recipe, args.recipe, args.set, section="train", extra={"block": args.block})
+        out = empty_output(args.out)
         if args.threads:
             os.environ["OMP_NUM_THREADS"] = str(args.threads)
         ck = FolderCheckpointer(args.ckpt) if args.ckpt else None
-        metrics = run(recipe, {"scene": args.scene, "partition": args.partition}, args.out, ck)
-    except BadInput as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps(metrics, sort_keys=True))
-    return 0
+        return run(recipe, {"scene": args.scene, "partition": args.partition}, out, ck)
+
+    return cli_result(body)
 
 
 if __name__ == "__main__":

@@ -37,7 +37,6 @@ import argparse
 import contextlib
 import functools
 import http.server
-import json
 import math
 import os
 import sys
@@ -50,7 +49,8 @@ from typing import Any
 
 import numpy as np
 
-from workers.common import BadInput, Checkpointer, describe, doc, read_json, write_json
+from workers.common import (BadInput, Checkpointer, add_recipe_args, cli_result, describe, doc, empty_output,
+                            load_recipe, read_json, write_json)
 
 STAGE = "viewer_check"
 VERSION = 1
@@ -385,30 +385,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scene", help="scene folder (ingest): the held-out cameras and photos")
     p.add_argument("--viewer", default=str(Path(__file__).resolve().parents[1] / "viewer"),
                    help="viewer folder (default: this repository's viewer/)")
-    p.add_argument("--recipe", help="YAML/JSON file with recipe keys")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a recipe key")
+    add_recipe_args(p, "viewer_check")
     args = p.parse_args(argv)
-    from workers.bake import load_recipe
 
-    try:
-        recipe = load_recipe(args.recipe, args.set, Recipe, "viewer_check")
+    def body() -> dict:
+        recipe = load_recipe(Recipe, args.recipe, args.set, "viewer_check", section="viewer_check")
         inputs = {"site": Path(args.site), "viewer": Path(args.viewer)}
         if args.scene:
             inputs["scene"] = Path(args.scene)
         read_json(inputs["site"] / "manifest.json", "manifest.json")
-        out = Path(args.out)
-        if out.exists() and (not out.is_dir() or any(out.iterdir())):
-            raise BadInput(f"{out}: output folder is not empty")
-        out.mkdir(parents=True, exist_ok=True)
-        metrics = run(recipe, inputs, out)
-    except BadInput as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return run(recipe, inputs, empty_output(args.out))
+
+    try:
+        return cli_result(body)
     except CheckFailed as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    print(json.dumps(metrics, sort_keys=True))
-    return 0
 
 
 if __name__ == "__main__":
