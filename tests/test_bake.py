@@ -260,3 +260,26 @@ def test_bake_is_deterministic(baked, tmp_path):
     assert names == sorted(p.name for p in (tmp_path / "again").iterdir())
     for n in names:
         assert (out / n).read_bytes() == (tmp_path / "again" / n).read_bytes(), n
+
+
+def test_occupancy_renders_start_at_the_block_interval():
+    """The model renders each occupancy ray from its entry into the owned prism (transmittance 1
+    there, as in the composite), and rays that miss the prism are not rendered at all."""
+    calls = []
+
+    class Recorder:
+        def render_samples(self, o, d, t_min=None):
+            calls.append((np.array(o), np.array(d), np.array(t_min)))
+            c = torch.tensor([[0.5, 0.0, 0.0]], dtype=torch.float64).repeat(len(o), 1)
+            one = torch.ones(len(o), dtype=torch.float64)
+            return c, 0.5 * one, 50.0 * one, c, torch.as_tensor(d, dtype=torch.float64)
+
+    o_w = np.array([[-5.0, 0.5, 0.5], [-5.0, 9.0, 0.5], [1.0, 0.5, 0.5]])
+    d_w = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    owned = (0.0, 2.0, 0.0, 2.0)  # x in [0, 2], y in [0, 2]; local = world (centre 0, scale 1)
+    o_l, d_l, t0, t1 = br.block_interval(o_w, d_w, np.zeros(3), np.zeros(3), 1.0, owned)
+    c, info = bake.occupancy_samples(Recorder(), o_l, d_l, t0, t1, 4.0 / 64, bake.Recipe(), br.RenderSettings())
+    (o, d, t_min), = calls
+    np.testing.assert_allclose(o, o_w[[0, 2]])          # the ray at y = 9 misses the prism
+    np.testing.assert_allclose(t_min, [5.0, 0.0])        # from the prism's face; from the camera inside it
+    assert len(c) == 2 and info["n_rays"] == 3

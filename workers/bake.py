@@ -57,7 +57,7 @@ from workers.common import (BadInput, Checkpointer, add_recipe_args, cli_result,
                             load_recipe, read_json, write_json)
 
 STAGE = "bake"
-VERSION = 1
+VERSION = 2  # 2: occupancy weights from the block interval's entry
 BLOCK_FORMAT = "cityweb.baked_block/1"
 
 M = br.VIEWER_FROM_TRAINING
@@ -215,15 +215,17 @@ class SubModelSource:
             return lambertian_mlp()
         return self.model.deferred.export_weights()
 
-    def render_samples(self, o_local: np.ndarray, d_local: np.ndarray, chunk: int = 4096):
-        """Render rays with the model's own sampler: (contracted points (K, 3), weights (K,),
-        sigma (K,), local points (K, 3), ray directions (K, 3))."""
+    def render_samples(self, o_local: np.ndarray, d_local: np.ndarray, t_min: np.ndarray | None = None,
+                       chunk: int = 4096):
+        """Render rays with the model's own sampler from local distance ``t_min`` on (None: 0):
+        (contracted points (K, 3), weights (K,), sigma (K,), local points (K, 3), ray directions (K, 3))."""
         outs = []
         o = torch.as_tensor(o_local, dtype=torch.float32)
         d = torch.as_tensor(d_local, dtype=torch.float32)
+        tm0 = torch.zeros(o.shape[0]) if t_min is None else torch.as_tensor(t_min, dtype=torch.float32)
         with torch.no_grad():
             for a in range(0, o.shape[0], chunk):
-                r = self.model.render_rays(o[a:a + chunk], d[a:a + chunk])
+                r = self.model.render_rays(o[a:a + chunk], d[a:a + chunk], t_min=tm0[a:a + chunk])
                 s = r["samples"]
                 ri = s.ray_indices
                 tm = 0.5 * (s.t0 + s.t1).double()
@@ -431,10 +433,16 @@ def voxel_touches_owned(ijk: np.ndarray, resolution: int, owned_local) -> np.nda
 
 def occupancy_samples(source, o_local: np.ndarray, d_local: np.ndarray, t0: np.ndarray, t1: np.ndarray,
                       step: float, recipe: Recipe, settings: br.RenderSettings) -> tuple[torch.Tensor, dict]:
-    """Contracted points of samples with weight > threshold and alpha > threshold (viewer step)."""
+    """Contracted points of samples with weight > threshold and alpha > threshold (viewer step).
+
+    Rays are rendered from their entry into the block's (owned) interval ``t0`` on, transmittance 1
+    there: as the block contributes to a composite, where whatever lies in front belongs to other
+    blocks. (Rendering the whole ray instead lets the model's own coarse far field in front dim the
+    block's surfaces below the weight threshold: measured on toycity L0_1_1, 1.8 dB lost in the bake.)"""
     info: dict[str, Any] = {"n_rays": int(o_local.shape[0])}
     if hasattr(source, "render_samples"):
-        c, w, sigma, xl, dl = source.render_samples(o_local, d_local)
+        hit = np.asarray(t1 > t0)
+        c, w, sigma, xl, dl = source.render_samples(o_local[hit], d_local[hit], t_min=np.maximum(t0[hit], 0.0))
         step_world = world_step(xl, dl, step)
         alpha = -torch.expm1(-sigma * step_world)
         info["sampler"] = "model"
