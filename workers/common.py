@@ -129,6 +129,13 @@ def parse(cls: type[T], data: dict[str, Any] | None, where: str = "") -> T:
     return obj
 
 
+def need(recipe: Any, ok: bool, key: str, what: str) -> None:
+    """A recipe's ``validate`` check: ``need(self, self.steps >= 1, "steps", "at least 1")`` raises
+    ``BadInput("steps: expected at least 1, got 0")`` when ``ok`` is false."""
+    if not ok:
+        raise BadInput(f"{key}: expected {what}, got {getattr(recipe, key)!r}")
+
+
 def load_recipe(cls: type[T], path: str | os.PathLike | None = None, sets: typing.Iterable[str] = (),
                 where: str = "recipe", section: str | None = None, extra: dict[str, Any] | None = None) -> T:
     """A stage CLI's recipe: an optional YAML/JSON file of recipe keys (or a run config, whose

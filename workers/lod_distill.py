@@ -70,7 +70,7 @@ import numpy as np
 import torch
 
 from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, cli_result, describe, doc,
-                            empty_output, load_recipe, read_json, to_dict)
+                            empty_output, load_recipe, need, read_json, to_dict)
 from workers import refine as rf
 
 STAGE = "lod_distill"
@@ -117,25 +117,21 @@ class Recipe:
     seed: int = doc("random seed (rays, jitter, points)", 0)
 
     def validate(self) -> None:
-        def need(ok: bool, key: str, what: str) -> None:
-            if not ok:
-                raise BadInput(f"{key}: expected {what}, got {getattr(self, key)!r}")
-
-        need(self.steps >= 1, "steps", "at least 1")
-        need(self.rays_per_batch >= 1, "rays_per_batch", "at least 1")
-        need(self.target_pool >= 0, "target_pool", ">= 0")
-        need(self.points_per_batch >= 0 and self.random_points >= 0, "points_per_batch", ">= 0")
-        need(self.lr > 0 and self.lr_final > 0, "lr", "positive learning rates")
-        need(0 <= self.coarse_to_fine <= 1, "coarse_to_fine", "a fraction in [0, 1]")
+        need(self, self.steps >= 1, "steps", "at least 1")
+        need(self, self.rays_per_batch >= 1, "rays_per_batch", "at least 1")
+        need(self, self.target_pool >= 0, "target_pool", ">= 0")
+        need(self, self.points_per_batch >= 0 and self.random_points >= 0, "points_per_batch", ">= 0")
+        need(self, self.lr > 0 and self.lr_final > 0, "lr", "positive learning rates")
+        need(self, 0 <= self.coarse_to_fine <= 1, "coarse_to_fine", "a fraction in [0, 1]")
         for k in ("rgb_weight", "diffuse_weight", "feature_weight", "opacity_weight", "density_weight",
                   "value_weight", "photo_weight"):
-            need(getattr(self, k) >= 0, k, ">= 0")
-        need(self.charbonnier_eps > 0, "charbonnier_eps", "> 0")
-        need(0 < self.occupancy_decay <= 1, "occupancy_decay", "a factor in (0, 1]")
-        need(self.occupancy_every >= 1, "occupancy_every", "at least 1")
-        need(0 <= self.prior_until <= 1, "prior_until", "a fraction in [0, 1]")
-        need(self.eval_every >= 0 and self.eval_max_views >= 0, "eval_every", ">= 0")
-        need(self.ckpt_every >= 0, "ckpt_every", ">= 0")
+            need(self, getattr(self, k) >= 0, k, ">= 0")
+        need(self, self.charbonnier_eps > 0, "charbonnier_eps", "> 0")
+        need(self, 0 < self.occupancy_decay <= 1, "occupancy_decay", "a factor in (0, 1]")
+        need(self, self.occupancy_every >= 1, "occupancy_every", "at least 1")
+        need(self, 0 <= self.prior_until <= 1, "prior_until", "a fraction in [0, 1]")
+        need(self, self.eval_every >= 0 and self.eval_max_views >= 0, "eval_every", ">= 0")
+        need(self, self.ckpt_every >= 0, "ckpt_every", ">= 0")
 
 
 # ------------------------------------------------------------------------------- planner helpers

@@ -71,7 +71,7 @@ import numpy as np
 import torch
 
 from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, cli_result, describe, doc,
-                            empty_output, load_recipe, read_json, to_dict, write_json)
+                            empty_output, load_recipe, need, read_json, to_dict, write_json)
 
 STAGE = "refine"
 VERSION = 1
@@ -114,26 +114,22 @@ class Recipe:
     seed: int = doc("random seed (rays, jitter, backgrounds)", 0)
 
     def validate(self) -> None:
-        def need(ok: bool, key: str, what: str) -> None:
-            if not ok:
-                raise BadInput(f"{key}: expected {what}, got {getattr(self, key)!r}")
-
-        need(self.mlp_steps >= 0, "mlp_steps", ">= 0")
-        need(self.mlp_pool >= 1, "mlp_pool", ">= 1")
-        need(self.mlp_batch >= 1, "mlp_batch", ">= 1")
-        need(self.mlp_lr > 0, "mlp_lr", "> 0")
-        need(self.mlp_init in ("largest", "fresh"), "mlp_init", "'largest' or 'fresh'")
-        need(self.steps >= 0, "steps", ">= 0")
-        need(self.rays_per_batch >= 1, "rays_per_batch", ">= 1")
-        need(self.lr > 0, "lr", "> 0")
-        need(self.joint_mlp_lr > 0, "joint_mlp_lr", "> 0")
-        need(0 < self.lr_final_factor <= 1, "lr_final_factor", "a factor in (0, 1]")
-        need(0 <= self.coarse_fraction < 1, "coarse_fraction", "a fraction in [0, 1)")
-        need(self.charbonnier_eps > 0, "charbonnier_eps", "> 0")
-        need(self.eval_every >= 0, "eval_every", ">= 0")
-        need(self.eval_max_views >= 0, "eval_max_views", ">= 0")
-        need(0 < self.eval_scale <= 1, "eval_scale", "a scale in (0, 1]")
-        need(self.ckpt_every >= 0, "ckpt_every", ">= 0")
+        need(self, self.mlp_steps >= 0, "mlp_steps", ">= 0")
+        need(self, self.mlp_pool >= 1, "mlp_pool", ">= 1")
+        need(self, self.mlp_batch >= 1, "mlp_batch", ">= 1")
+        need(self, self.mlp_lr > 0, "mlp_lr", "> 0")
+        need(self, self.mlp_init in ("largest", "fresh"), "mlp_init", "'largest' or 'fresh'")
+        need(self, self.steps >= 0, "steps", ">= 0")
+        need(self, self.rays_per_batch >= 1, "rays_per_batch", ">= 1")
+        need(self, self.lr > 0, "lr", "> 0")
+        need(self, self.joint_mlp_lr > 0, "joint_mlp_lr", "> 0")
+        need(self, 0 < self.lr_final_factor <= 1, "lr_final_factor", "a factor in (0, 1]")
+        need(self, 0 <= self.coarse_fraction < 1, "coarse_fraction", "a fraction in [0, 1)")
+        need(self, self.charbonnier_eps > 0, "charbonnier_eps", "> 0")
+        need(self, self.eval_every >= 0, "eval_every", ">= 0")
+        need(self, self.eval_max_views >= 0, "eval_max_views", ">= 0")
+        need(self, 0 < self.eval_scale <= 1, "eval_scale", "a scale in (0, 1]")
+        need(self, self.ckpt_every >= 0, "ckpt_every", ">= 0")
 
 
 def recipe_digest(recipe: Any) -> str:

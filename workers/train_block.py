@@ -63,7 +63,7 @@ import numpy as np
 import torch
 
 from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, cli_result, describe, doc,
-                            empty_output, load_recipe, parse, read_json, to_dict, write_json)
+                            empty_output, load_recipe, need, parse, read_json, to_dict, write_json)
 
 STAGE = "train_block"
 VERSION = 1
@@ -142,28 +142,24 @@ class Recipe:
     seed: int = doc("random seed (rays, jitter, backgrounds, initialization)", 0)
 
     def validate(self) -> None:
-        def need(ok: bool, key: str, what: str) -> None:
-            if not ok:
-                raise BadInput(f"{key}: expected {what}, got {getattr(self, key)!r}")
-
-        need(self.steps >= 1, "steps", "at least 1")
-        need(self.rays_per_batch >= 1, "rays_per_batch", "at least 1")
-        need(self.samples >= 8, "samples", "at least 8")
-        need(self.grid_resolution >= 2, "grid_resolution", "at least 2")
-        need(self.triplane_resolution == 0 or self.triplane_resolution >= 2, "triplane_resolution", "0 or >= 2")
-        need(self.occupancy_resolution >= 4 and self.occupancy_resolution % 2 == 0, "occupancy_resolution",
+        need(self, self.steps >= 1, "steps", "at least 1")
+        need(self, self.rays_per_batch >= 1, "rays_per_batch", "at least 1")
+        need(self, self.samples >= 8, "samples", "at least 8")
+        need(self, self.grid_resolution >= 2, "grid_resolution", "at least 2")
+        need(self, self.triplane_resolution == 0 or self.triplane_resolution >= 2, "triplane_resolution", "0 or >= 2")
+        need(self, self.occupancy_resolution >= 4 and self.occupancy_resolution % 2 == 0, "occupancy_resolution",
              "an even number >= 4")
-        need(0 < self.occupancy_decay <= 1, "occupancy_decay", "a factor in (0, 1]")
-        need(self.occupancy_every >= 1, "occupancy_every", "at least 1")
-        need(0 <= self.prior_until <= 1, "prior_until", "a fraction in [0, 1]")
-        need(0 <= self.coarse_to_fine <= 1, "coarse_to_fine", "a fraction in [0, 1]")
-        need(self.lr > 0 and self.lr_final > 0, "lr", "positive learning rates")
-        need(1 <= self.grid_log2_hashmap_size <= 24, "grid_log2_hashmap_size", "1..24")
-        need(1 <= self.plane_log2_hashmap_size <= 24, "plane_log2_hashmap_size", "1..24")
-        need(self.eval_every >= 0, "eval_every", ">= 0")
-        need(self.ckpt_every >= 0, "ckpt_every", ">= 0")
-        need(self.depth_window > 0, "depth_window", "> 0")
-        need(self.charbonnier_eps > 0, "charbonnier_eps", "> 0")
+        need(self, 0 < self.occupancy_decay <= 1, "occupancy_decay", "a factor in (0, 1]")
+        need(self, self.occupancy_every >= 1, "occupancy_every", "at least 1")
+        need(self, 0 <= self.prior_until <= 1, "prior_until", "a fraction in [0, 1]")
+        need(self, 0 <= self.coarse_to_fine <= 1, "coarse_to_fine", "a fraction in [0, 1]")
+        need(self, self.lr > 0 and self.lr_final > 0, "lr", "positive learning rates")
+        need(self, 1 <= self.grid_log2_hashmap_size <= 24, "grid_log2_hashmap_size", "1..24")
+        need(self, 1 <= self.plane_log2_hashmap_size <= 24, "plane_log2_hashmap_size", "1..24")
+        need(self, self.eval_every >= 0, "eval_every", ">= 0")
+        need(self, self.ckpt_every >= 0, "ckpt_every", ">= 0")
+        need(self, self.depth_window > 0, "depth_window", "> 0")
+        need(self, self.charbonnier_eps > 0, "charbonnier_eps", "> 0")
 
     def field_config(self):
         from citymath.field import FieldConfig
