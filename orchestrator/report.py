@@ -267,8 +267,10 @@ def collect(store, run: Mapping[str, Any], extra: Mapping[str, Any] | None = Non
                          "frame_ms": _num(r.get("frame_ms"))}
                         for i, r in enumerate(rows) if isinstance(r, dict)]
         if tree is not None:
-            screenshots += [{"node": name, "name": f, "digest": tree.files[f].digest}
-                            for f in sorted(tree.files) if f.startswith("screenshots/") and f.endswith(".png")]
+            shots = [f for f in tree.files if f.startswith("screenshots/") and f.endswith(".png")]
+            first = ["screenshots/view.png", "screenshots/blocks.png", "screenshots/far.png"]  # viewer_check's
+            shots.sort(key=lambda f: (first.index(f) if f in first else len(first), f))
+            screenshots += [{"node": name, "name": f, "digest": tree.files[f].digest} for f in shots]
         if n.get("stage") == "package" or (tree is not None and "manifest.json" in tree.files
                                            and "report.json" in tree.files):
             rep = _json_file(store, tree, "report.json") or {}
