@@ -335,3 +335,19 @@ def test_viewer_check_stage_records_and_gates(scene, tmp_path):
     assert (tmp_path / "out" / "views" / f"{rows[0]['view']}_browser.png").is_file()
     assert sorted(p.name for p in (tmp_path / "out" / "screenshots").iterdir()) == ["blocks.png", "far.png",
                                                                                       "view.png"]
+
+
+def test_a_browser_that_does_not_start_is_retried(tmp_path, monkeypatch):
+    """Chromium failing to start is an accident of the machine: an OSError, which the driver's
+    failure policy retries (a view below psnr_min is not: CheckFailed)."""
+    from orchestrator.dag import should_retry
+    from workers import viewer_check as vc
+
+    broken = tmp_path / "chromium"
+    broken.write_text("#!/bin/sh\nexit 1\n")
+    broken.chmod(0o755)
+    monkeypatch.setenv("CITYWEB_CHROMIUM", str(broken))
+    with pytest.raises(ConnectionError, match="did not start") as e:
+        vc.Browser("http://127.0.0.1:9", 64, 48)
+    assert should_retry(e.value, attempts=1, max_retries=2)
+    assert not should_retry(vc.CheckFailed("view v: 20 dB < psnr_min 35"), attempts=1, max_retries=2)

@@ -189,20 +189,26 @@ class Browser:
     frame stats, ``pixels`` reads the float image back."""
 
     def __init__(self, url: str, width: int, height: int, hud: bool = False):
-        from playwright.sync_api import sync_playwright
+        from playwright.sync_api import Error as PlaywrightError, sync_playwright
 
         self._pw = sync_playwright().start()
         try:
             self.browser = self._pw.chromium.launch(executable_path=chromium_path(), headless=True,
-                                                    args=CHROME_ARGS)
+                                                    args=CHROME_ARGS, timeout=180_000)
             self.page = self.browser.new_page(viewport={"width": max(width, 200) + 20,
                                                         "height": max(height, 150) + 20})
+            self.page.set_default_timeout(300_000)  # SwiftShader on a loaded CPU is slow, not broken
             self.errors: list[str] = []
             self.page.on("pageerror", lambda e: self.errors.append(str(e)))
             self.page.goto(f"{url}/viewer/index.html?manifest=/scene/manifest.json&static=1&deterministic=1"
                            f"&w={width}&h={height}&hud={int(hud)}")
             self.info = self.page.evaluate("window.cityweb.ready")
             self._raise_errors()
+        except PlaywrightError as e:
+            self.close()
+            # a browser that does not start or load is an accident of the machine: an OSError, so the
+            # driver's failure policy retries the task
+            raise ConnectionError(f"viewer_check: Chromium did not start or load the viewer: {e}") from e
         except BaseException:
             self.close()
             raise
@@ -235,7 +241,8 @@ class Browser:
     def close(self) -> None:
         try:
             if getattr(self, "browser", None) is not None:
-                self.browser.close()
+                with contextlib.suppress(Exception):  # a crashed browser cannot be closed, only left
+                    self.browser.close()
         finally:
             self._pw.stop()
 
