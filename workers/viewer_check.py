@@ -5,10 +5,10 @@ the site is served with; part of the key, so a viewer change reruns the check) a
 ``scene`` (workers.ingest: the held-out cameras and their photos; without it the manifest's default
 camera is the one view).
 
-For each of the first ``views`` held-out cameras, at ``scale`` of the photo size: the scene and the
-viewer are served on 127.0.0.1 for the check's duration (read-only, an ephemeral port), headless Chromium (WebGL2 on SwiftShader,
-driven by Playwright) renders the camera deterministically (no jitter, no progressive averaging)
-and reads back the float image; ``citymath.baked_render`` renders the blocks the viewer drew (its
+For each of the first ``views`` held-out cameras, at ``scale`` of the photo size: the scene and
+the viewer are served on 127.0.0.1 for the check's duration (GET only, an ephemeral port),
+headless Chromium (WebGL2 on SwiftShader, driven by Playwright) renders the camera
+deterministically (no jitter, no progressive averaging) and reads back the float image; ``citymath.baked_render`` renders the blocks the viewer drew (its
 level-of-detail cut minus frustum-culled blocks) with the manifest's rules. The check records the
 PSNR of browser against reference and of both against the photo, whether the viewer's cut equals
 the reference rule's (``citymath.baked_render.lod_cut``), the time of the first frame (fetching,
@@ -27,8 +27,9 @@ Output:
                                 first handover distance: the coarse level)
 
 Chromium is Debian's (``/usr/bin/chromium``, or ``$CITYWEB_CHROMIUM``); ``available()`` says whether
-this machine can run the check, and the plan leaves the stage out (``viewer_check: auto``) or
-refuses to start (``on``) when it cannot.
+this machine can run the check, and the plan leaves the stage out (``browser_check: auto``) or
+refuses to start (``on``) when it cannot. A browser that does not start is an OSError (the driver
+retries the task); a view below ``psnr_min`` is ``CheckFailed`` (not retried).
 """
 
 from __future__ import annotations
