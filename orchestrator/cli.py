@@ -91,6 +91,8 @@ def cmd_run(args) -> int:
     local = "://" not in cfg.store.url
     created = local and not (base / cfg.store.url).exists()
     store = _store(cfg, base)
+    for old in store.close_interrupted_runs():
+        print(f"closed run {old}: its driver is gone (interrupted); a rerun resumes its checkpoints")
     run_id = f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
     store.begin_run(run_id, {"config": str(Path(args.config).resolve())})
     t0 = time.time()
@@ -190,8 +192,12 @@ def cmd_status(args) -> int:
         states = {}
         for n in nodes.values():
             states[n["state"]] = states.get(n["state"], 0) + 1
-        print(f"{rec['run_id']}: {rec.get('state', '?')}  " +
-              ", ".join(f"{v} {k}" for k, v in sorted(states.items())))
+        state = rec.get("state", "?")
+        if store.driver_gone(rec):
+            state = "running, but its driver is gone (interrupted)"
+        elif rec.get("interrupted"):
+            state += " (interrupted)"
+        print(f"{rec['run_id']}: {state}  " + ", ".join(f"{v} {k}" for k, v in sorted(states.items())))
     return 0
 
 

@@ -184,7 +184,8 @@ class Roots:
 
     Roots are run records (their nodes' ``key``, ``outputs`` and ``inputs``), plus explicit action
     keys and object digests. Runs still ``running`` are roots so that a live run's checkpoints and
-    fresh outputs survive a concurrent gc; mark a crashed run ``failed`` to release it.
+    fresh outputs survive a concurrent gc, unless their driver is known to be gone
+    (``Store.driver_gone``; ``Store.close_interrupted_runs`` closes such runs).
     """
     keep_last: int = 5           # the newest N runs (by creation time)
     named: bool = True           # every run that has a name in refs/
@@ -886,6 +887,36 @@ class Store:
         self._io.write_atomic(f"runs/{run_id}.json", _json(rec))
         return rec
 
+    def driver_gone(self, rec: Mapping[str, Any]) -> bool:
+        """Whether a ``running`` run's driver is known to be dead: the record was begun on this host
+        by a process that no longer exists. Records from other hosts are never judged (unknown is
+        alive: a run is only released on evidence)."""
+        pid = rec.get("pid")
+        if rec.get("state") != "running" or rec.get("host") != self._host or not isinstance(pid, int):
+            return False
+        if pid == os.getpid():
+            return False
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        except PermissionError:  # another user's live process
+            return False
+        return False
+
+    def close_interrupted_runs(self) -> list[str]:
+        """Close every ``running`` run whose driver is gone (``driver_gone``) as ``failed``, marked
+        ``interrupted``: it stops pinning its checkpoints beyond gc's grace period, and ``status``
+        stops calling it running. Its nodes' checkpoints stay, so a rerun of its config resumes."""
+        closed = []
+        for rec in self._runs(strict=False):
+            if self.driver_gone(rec):
+                rec = self.finish_run(rec["run_id"], "failed")
+                rec["interrupted"] = True
+                self._io.write_atomic(f"runs/{rec['run_id']}.json", _json(rec))
+                closed.append(rec["run_id"])
+        return closed
+
     def list_runs(self) -> list[dict]:
         """All run records, oldest first (unreadable ones are skipped with a warning)."""
         return self._runs(strict=False)
@@ -958,14 +989,14 @@ class Store:
         if roots.named:
             root_runs.update(self.names().values())
         if roots.in_progress:
-            root_runs.update(r["run_id"] for r in runs if r.get("state") == "running")
+            root_runs.update(r["run_id"] for r in runs if r.get("state") == "running" and not self.driver_gone(r))
         live_keys = set(roots.keys)
         ckpt_keys = set(roots.keys)  # checkpoints only matter to stages that may still resume
         live_digests = set(roots.digests)
         for r in runs:
             if r.get("run_id") not in root_runs:
                 continue
-            running = roots.in_progress and r.get("state") == "running"
+            running = roots.in_progress and r.get("state") == "running" and not self.driver_gone(r)
             for node in r.get("nodes", {}).values():
                 if is_digest(node.get("key")):
                     live_keys.add(node["key"])

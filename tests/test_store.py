@@ -346,6 +346,35 @@ def test_gc_keeps_reachable_and_sweeps_unreachable_after_grace(store, tmp_path):
     assert objects(store) == {} and list(store._io.walk_files("actions")) == []
 
 
+def test_a_run_whose_driver_died_is_closed_and_stops_pinning_checkpoints(store, tmp_path):
+    """A driver killed mid-run leaves its record ``running``. On this host its pid is checked:
+    the next run closes it as failed (interrupted), gc stops keeping its checkpoints alive (after
+    the grace period), and a live run or another host's run is never judged dead."""
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    key = key_of("train_block[interrupted]")
+    store.begin_run("crashed")
+    rec = store.update_run("crashed", {"train_block[a]": {"state": "running", "key": key}})
+    rec["pid"] = dead.pid
+    store._io.write_atomic("runs/crashed.json", json.dumps(rec).encode())
+    store.checkpointer(key, claim=True).save(3, make_folder(tmp_path / "ck", {"model.bin": b"step 3"}))
+    store.begin_run("alive")                                  # this process: alive
+    other = dict(rec, run_id="elsewhere", host="another-host")  # unknown: alive
+    store._io.write_atomic("runs/elsewhere.json", json.dumps(other).encode())
+    assert [store.driver_gone(store.get_run(r)) for r in ("crashed", "alive", "elsewhere")] == [True, False, False]
+
+    report = store.gc(Roots(keep_last=0, named=False), grace_s=0)
+    assert "crashed" not in report.root_runs and {"alive", "elsewhere"} <= set(report.root_runs)
+    assert report.deleted_checkpoints == 0  # "elsewhere" names the same key: still pinned
+    store._io.remove("runs/elsewhere.json")
+    assert store.close_interrupted_runs() == ["crashed"]
+    closed = store.get_run("crashed")
+    assert closed["state"] == "failed" and closed["interrupted"] and closed["finished"]
+    assert store.close_interrupted_runs() == []
+    assert store.checkpointer(key).steps() == [3]  # a rerun resumes from it until gc's grace ends
+    assert store.gc(Roots(keep_last=0, named=False), grace_s=0).deleted_checkpoints == 1
+
+
 def test_gc_refuses_to_guess_with_an_unreadable_run_record(store):
     (Path(store._io.root) / "runs" / "broken.json").write_text("{not json")
     with pytest.raises(StoreError, match="broken"):
