@@ -347,7 +347,10 @@ def test_a_browser_that_does_not_start_is_retried(tmp_path, monkeypatch):
     broken.write_text("#!/bin/sh\nexit 1\n")
     broken.chmod(0o755)
     monkeypatch.setenv("CITYWEB_CHROMIUM", str(broken))
-    with pytest.raises(ConnectionError, match="did not start") as e:
-        vc.Browser("http://127.0.0.1:9", 64, 48)
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(1) as pool, pytest.raises(ConnectionError, match="did not start") as e:
+        # a thread of its own: this module's browser fixture holds Playwright's loop in this one
+        pool.submit(vc.Browser, "http://127.0.0.1:9", 64, 48).result()
     assert should_retry(e.value, attempts=1, max_retries=2)
     assert not should_retry(vc.CheckFailed("view v: 20 dB < psnr_min 35"), attempts=1, max_retries=2)
