@@ -292,8 +292,8 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     if unknown:
         raise BadInput(f"viewer_check: unknown input {unknown[0]!r} (expected site, viewer, scene)")
     ok, why = available()
-    if not ok:
-        raise BadInput(f"viewer_check: {why}")
+    if not ok:  # the machine, not the input: never a rollback of the run; retried (another node may have it)
+        raise FileNotFoundError(f"viewer_check: {why} on {os.uname().nodename}")
     from citymath import baked_render as br
     from workers import package
     from workers.bake import write_png
