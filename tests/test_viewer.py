@@ -356,6 +356,6 @@ def test_a_browser_that_does_not_start_is_retried(tmp_path, monkeypatch):
     assert not should_retry(vc.CheckFailed("view v: 20 dB < psnr_min 35"), attempts=1, max_retries=2)
     # a node without Chromium: a machine error (retried elsewhere), never bad input (a rollback)
     monkeypatch.setenv("CITYWEB_CHROMIUM", str(tmp_path / "absent"))
-    with pytest.raises(FileNotFoundError, match="not found on") as e:
+    with pytest.raises(FileNotFoundError, match=r"absent not found .* on ") as e:
         vc.run(vc.Recipe(), {"site": tmp_path, "viewer": ROOT / "viewer"}, tmp_path / "out")
     assert should_retry(e.value, attempts=1, max_retries=2)
