@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import re
 import statistics
 import subprocess
 import sys
@@ -31,10 +30,11 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.docs import DOC, write_section  # noqa: E402
+
 from citymath import hashgrid as hg  # noqa: E402
 
 HEADING = "## Hash grid"
-DOC = ROOT / "docs" / "benchmarks.md"
 IMPLS = ("reference", "fast")
 LABELS = {
     "reference": "(a) reference: per-level torch, 8 gathers + weighted sum",
@@ -247,16 +247,6 @@ def section(results: list[dict], equal: dict, mach: dict, batch: int, reps: int,
     return "\n".join(lines)
 
 
-def write_section(text: str, path: Path = DOC) -> None:
-    old = path.read_text() if path.exists() else "# Benchmarks\n\n"
-    pat = re.compile(r"^## Hash grid\n.*?(?=^## |\Z)", re.S | re.M)
-    if pat.search(old):
-        new = pat.sub(lambda _: text.rstrip("\n") + "\n\n", old, count=1)
-    else:
-        new = old.rstrip("\n") + "\n\n" + text.rstrip("\n") + "\n"
-    path.write_text(new.rstrip("\n") + "\n")
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--batch", type=int, default=1 << 17, help="points per step")
@@ -281,7 +271,7 @@ def main(argv=None) -> int:
     text = section(results, equal, machine(), args.batch, args.reps, time.perf_counter() - t0)
     print(text)
     if args.write:
-        write_section(text)
+        write_section(HEADING, text, DOC)
         print(f"wrote {DOC}", file=sys.stderr)
     return 0
 

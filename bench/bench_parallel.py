@@ -32,7 +32,6 @@ import json
 import math
 import os
 import platform
-import re
 import shutil
 import subprocess
 import sys
@@ -45,10 +44,11 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.docs import DOC, write_section  # noqa: E402
+
 from orchestrator import report  # noqa: E402
 
 HEADING = "## Block-parallel training and orchestration"
-DOC = ROOT / "docs" / "benchmarks.md"
 PLOT_DIR = ROOT / "docs" / "bench_parallel"
 SNAPSHOT = ("orchestrator", "workers", "citymath", "bench")  # what the benchmark runs, copied at its start
 
@@ -521,15 +521,6 @@ def write_plots(a: dict, wp: dict | None) -> str:
     return "bench_parallel/blocks_vs_monolith.png"
 
 
-def write_section(text: str, doc: Path | None = None) -> None:
-    doc = doc or DOC
-    old = doc.read_text() if doc.exists() else "# Benchmarks\n"
-    pat = re.compile(rf"^{re.escape(HEADING)}\n.*?(?=^## |\Z)", re.S | re.M)
-    new = pat.sub(lambda _: text.rstrip() + "\n\n", old) if pat.search(old) else old.rstrip() + "\n\n" + text.rstrip() + "\n"
-    doc.parent.mkdir(parents=True, exist_ok=True)
-    doc.write_text(new)
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -551,7 +542,7 @@ def main(argv: list[str] | None = None) -> int:
                        res.get("work_precision"))
         print(text)
         if args.write:
-            write_section(text)
+            write_section(HEADING, text, DOC)
         return 0
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_parallel_"))
     work.mkdir(parents=True, exist_ok=True)
@@ -570,8 +561,8 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             if args.work is None:
                 shutil.rmtree(work, ignore_errors=True)
-    global DOC, PLOT_DIR
-    DOC, PLOT_DIR = args.doc_root / "docs" / "benchmarks.md", args.doc_root / "docs" / "bench_parallel"
+    global PLOT_DIR
+    doc, PLOT_DIR = args.doc_root / "docs" / "benchmarks.md", args.doc_root / "docs" / "bench_parallel"
     shown = [x for x in ("--write", "--quick") if getattr(args, x[2:])] + (["--only", args.only] if args.only else [])
     from citymath import hashgrid
 
@@ -599,7 +590,7 @@ def main(argv: list[str] | None = None) -> int:
     text = section(a, r, shown, total, plot, wp)
     print(text)
     if args.write:
-        write_section(text)
+        write_section(HEADING, text, doc)
     return 0
 
 

@@ -23,7 +23,6 @@ import json
 import math
 import os
 import platform
-import re
 import subprocess
 import sys
 import time
@@ -34,13 +33,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.docs import DOC, write_section  # noqa: E402
+
 from bench import viewer_scene as vs  # noqa: E402
 from workers.viewer_check import CHROME_ARGS, chromium_path  # noqa: E402
 
 CHROMIUM = chromium_path()
 
 HEADING = "## Viewer"
-DOC = ROOT / "docs" / "benchmarks.md"
 TRAINED = ROOT / "configs" / "scenes" / "toycity"  # what `python -m orchestrator run configs/toycity.yaml` exports
 CAMERAS = {
     "overview": ((7.0, -7.0, 5.5), (0.0, 0.0, 0.2)),
@@ -185,16 +185,6 @@ def section(res: dict, scenes: list[Path], frames: int) -> str:
     return "\n".join(lines)
 
 
-def write_section(text: str, path: Path = DOC) -> None:
-    old = path.read_text() if path.exists() else "# Benchmarks\n\n"
-    pat = re.compile(r"^## Viewer\n.*?(?=^## |\Z)", re.S | re.M)
-    if pat.search(old):
-        new = pat.sub(lambda _: text.rstrip("\n") + "\n\n", old, count=1)
-    else:
-        new = old.rstrip("\n") + "\n\n" + text.rstrip("\n") + "\n"
-    path.write_text(new.rstrip("\n") + "\n")
-
-
 def screenshots(scene: Path, out: Path, w: int = 640, h: int = 400) -> list[Path]:
     """docs/viewer-*.png: the viewer page (canvas and HUD) on fixed views of the demo scene."""
     from playwright.sync_api import sync_playwright
@@ -258,7 +248,7 @@ def main(argv=None) -> int:
     text = section(res, [sc for sc, _ in scenes], args.frames)
     print(text)
     if args.write:
-        write_section(text)
+        write_section(HEADING, text, DOC)
         print(f"wrote {DOC}", file=sys.stderr)
     return 0
 
