@@ -8,7 +8,7 @@ from typing import Literal
 
 import pytest
 
-from workers.common import (BadInput, FolderCheckpointer, cli_result, describe, doc, empty_output, load_recipe, parse,
+from workers.common import (BadInput, FolderCheckpointer, check_inputs, cli_result, describe, doc, empty_output, load_recipe, parse,
                             staged, to_dict)
 
 
@@ -124,3 +124,14 @@ def test_every_stage_has_a_standalone_cli_with_recipe_flags(stage):
     assert "--recipe FILE, --config FILE" in out.stdout and "--set KEY=VALUE" in out.stdout
     mod = importlib.import_module(f"workers.{stage}")
     assert all(f"{name} (" in out.stdout for name in mod.Recipe.__dataclass_fields__)
+
+
+def test_check_inputs_names_the_missing_and_the_unknown():
+    check_inputs({"scene": 1, "partition": 2, "child:L0_0_0": 3}, "lod_distill", ["scene", "partition"],
+                 prefixes=["child:"])
+    with pytest.raises(BadInput, match=r"^bake: missing input 'submodel' \(got \['scene'\]\)$"):
+        check_inputs({"scene": 1}, "bake", ["submodel", "scene"])
+    with pytest.raises(BadInput, match=r"^package: unknown input 'blocks' \(expected scene, mlp, block:<id>\)$"):
+        check_inputs({"scene": 1, "blocks": 2}, "package", ["scene"], ["mlp"], prefixes=["block:"])
+    with pytest.raises(BadInput, match="unknown input 'child:x'"):  # a prefix of another stage
+        check_inputs({"scene": 1, "child:x": 2}, "train_block", ["scene"])

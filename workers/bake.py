@@ -53,8 +53,8 @@ import torch
 
 from citymath import baked_render as br
 from citymath.contraction import uncontract, world_step
-from workers.common import (BadInput, Checkpointer, add_recipe_args, cli_result, describe, doc, empty_output,
-                            load_recipe, read_json, write_json)
+from workers.common import (BadInput, Checkpointer, add_recipe_args, check_inputs, cli_result, describe, doc,
+                            empty_output, load_recipe, read_json, write_json)
 
 STAGE = "bake"
 VERSION = 2  # 2: occupancy weights from the block interval's entry
@@ -825,9 +825,7 @@ def _eval_views(scene, block, recipe: Recipe) -> list:
 
 def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer | None = None) -> dict:
     """inputs: ``submodel`` (train_block / lod_distill / refine folder), ``scene``, ``partition``."""
-    for k in ("submodel", "scene", "partition"):
-        if k not in inputs:
-            raise BadInput(f"bake: missing input {k!r} (got {sorted(inputs)})")
+    check_inputs(inputs, "bake", ["submodel", "scene", "partition"])
     from workers.ingest import Scene
     from workers.partition import Partition
     from workers.train_block import load_submodel

@@ -129,6 +129,24 @@ def parse(cls: type[T], data: dict[str, Any] | None, where: str = "") -> T:
     return obj
 
 
+def check_inputs(inputs: typing.Mapping[str, Any], stage: str, required: typing.Iterable[str],
+                 optional: typing.Iterable[str] = (), prefixes: typing.Iterable[str] = ()) -> None:
+    """A stage's input names, checked before anything is read: every ``required`` name present,
+    and nothing but ``required``, ``optional`` and ``<prefix><id>`` names. One-line ``BadInput``.
+
+    Example: ``check_inputs({"scene": p}, "bake", ["submodel", "scene"])`` raises
+    ``BadInput("bake: missing input 'submodel' (got ['scene'])")``."""
+    required, optional, prefixes = list(required), list(optional), tuple(prefixes)
+    for k in required:
+        if k not in inputs:
+            raise BadInput(f"{stage}: missing input {k!r} (got {sorted(inputs)})")
+    known = set(required) | set(optional)
+    unknown = sorted(k for k in inputs if k not in known and not k.startswith(prefixes))
+    if unknown:
+        expected = ", ".join([*required, *optional, *(f"{p}<id>" for p in prefixes)])
+        raise BadInput(f"{stage}: unknown input {unknown[0]!r} (expected {expected})")
+
+
 def need(recipe: Any, ok: bool, key: str, what: str) -> None:
     """A recipe's ``validate`` check: ``need(self, self.steps >= 1, "steps", "at least 1")`` raises
     ``BadInput("steps: expected at least 1, got 0")`` when ``ok`` is false."""

@@ -72,8 +72,8 @@ import numpy as np
 import OpenImageIO as oiio  # noqa: I001  (OpenImageIO must be imported before pycolmap)
 import pycolmap
 
-from workers.common import (BadInput, Checkpointer, add_recipe_args, cli_result, describe, doc, load_recipe, read_json, staged, to_dict,
-                            write_json)
+from workers.common import (BadInput, Checkpointer, add_recipe_args, check_inputs, cli_result, describe, doc,
+                            load_recipe, read_json, staged, to_dict, write_json)
 
 STAGE = "ingest"
 VERSION = 1
@@ -872,8 +872,7 @@ def _split(names: list[str], recipe: Recipe, source: Path, model_file: str) -> t
 
 def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer | None = None) -> dict:
     """Read, validate and normalize ``inputs["source"]``; write the scene artifact into ``out``."""
-    if "source" not in inputs:
-        raise BadInput("inputs: expected a 'source' folder")
+    check_inputs(inputs, "ingest", ["source"])
     source = Path(inputs["source"])
     raw = _read_source(source, recipe)
     shas, depths = _validate(raw, recipe, source)

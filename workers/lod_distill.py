@@ -69,8 +69,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, cli_result, describe, doc,
-                            empty_output, load_recipe, need, read_json, to_dict)
+from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
+                            describe, doc, empty_output, load_recipe, need, read_json, to_dict)
 from workers import refine as rf
 
 STAGE = "lod_distill"
@@ -518,9 +518,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
         recipe = dataclasses.replace(recipe, block=block_id)
     if not recipe.block:
         raise BadInput("block: required (the id of the coarse block to distill)")
-    for k in ("scene", "partition"):
-        if k not in inputs:
-            raise BadInput(f"inputs: {k!r} folder required (got {sorted(inputs)})")
+    check_inputs(inputs, "lod_distill", ["scene", "partition"], prefixes=["child:"])
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     log = log or (lambda s: print(s, file=sys.stderr, flush=True))

@@ -46,8 +46,8 @@ from typing import Any
 import numpy as np
 
 from citymath import baked_render as br
-from workers.common import (BadInput, Checkpointer, add_recipe_args, cli_result, describe, doc, empty_output,
-                            load_recipe, read_json, write_json)
+from workers.common import (BadInput, Checkpointer, add_recipe_args, check_inputs, cli_result, describe, doc,
+                            empty_output, load_recipe, read_json, write_json)
 
 STAGE = "package"
 VERSION = 1
@@ -197,14 +197,7 @@ def _camera_entry(cam) -> dict:
 
 def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer | None = None) -> dict:
     t_start = time.perf_counter()
-    for k in ("partition", "scene"):
-        if k not in inputs:
-            raise BadInput(f"package: missing input {k!r} (got {sorted(inputs)})")
-    unknown = [k for k in inputs if k not in ("partition", "scene", "mlp")
-               and not k.startswith("block:") and not k.startswith("submodel:")]
-    if unknown:
-        raise BadInput(f"package: unknown input {unknown[0]!r} "
-                       "(expected partition, scene, mlp, block:<id>, submodel:<id>)")
+    check_inputs(inputs, "package", ["partition", "scene"], ["mlp"], prefixes=["block:", "submodel:"])
     from workers.ingest import Scene
     from workers.partition import Partition
 

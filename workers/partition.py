@@ -46,8 +46,8 @@ from typing import Literal
 
 import numpy as np
 
-from workers.common import (BadInput, Checkpointer, add_recipe_args, cli_result, describe, doc, load_recipe, read_json, staged, to_dict,
-                            write_json)
+from workers.common import (BadInput, Checkpointer, add_recipe_args, check_inputs, cli_result, describe, doc,
+                            load_recipe, read_json, staged, to_dict, write_json)
 from workers.ingest import Scene
 
 STAGE = "partition"
@@ -455,8 +455,7 @@ def _bid(level: int, i: int, j: int) -> str:
 
 def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer | None = None) -> dict:
     """Cut ``inputs["scene"]`` into blocks and levels; write partition.json and masks/ into ``out``."""
-    if "scene" not in inputs:
-        raise BadInput("inputs: expected a 'scene' folder")
+    check_inputs(inputs, "partition", ["scene"])
     scene = Scene.load(inputs["scene"])
     r = recipe
     cams = scene.cameras

@@ -70,8 +70,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, cli_result, describe, doc,
-                            empty_output, load_recipe, need, read_json, to_dict, write_json)
+from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
+                            describe, doc, empty_output, load_recipe, need, read_json, to_dict, write_json)
 
 STAGE = "refine"
 VERSION = 1
@@ -812,9 +812,7 @@ class Refiner:
 
 def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer | None = None, log=None) -> dict:
     """Refine all submodels jointly with one shared deferred MLP (see the module doc)."""
-    for k in ("scene", "partition"):
-        if k not in inputs:
-            raise BadInput(f"inputs: {k!r} folder required (got {sorted(inputs)})")
+    check_inputs(inputs, "refine", ["scene", "partition"], prefixes=["model:"])
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     log = log or (lambda s: print(s, file=sys.stderr, flush=True))

@@ -62,8 +62,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, cli_result, describe, doc,
-                            empty_output, load_recipe, need, parse, read_json, to_dict, write_json)
+from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
+                            describe, doc, empty_output, load_recipe, need, parse, read_json, to_dict, write_json)
 
 STAGE = "train_block"
 VERSION = 1
@@ -877,9 +877,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
         recipe = dataclasses.replace(recipe, block=block_id)
     if not recipe.block:
         raise BadInput("block: required (the id of the block to train)")
-    for k in ("scene", "partition"):
-        if k not in inputs:
-            raise BadInput(f"inputs: {k!r} folder required (got {sorted(inputs)})")
+    check_inputs(inputs, "train_block", ["scene", "partition"])
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     log = log or (lambda s: print(s, file=sys.stderr, flush=True))

@@ -50,8 +50,8 @@ from typing import Any
 
 import numpy as np
 
-from workers.common import (BadInput, Checkpointer, add_recipe_args, cli_result, describe, doc, empty_output,
-                            load_recipe, read_json, write_json)
+from workers.common import (BadInput, Checkpointer, add_recipe_args, check_inputs, cli_result, describe, doc,
+                            empty_output, load_recipe, read_json, write_json)
 
 STAGE = "viewer_check"
 VERSION = 1
@@ -285,12 +285,7 @@ def _to8(img: np.ndarray) -> np.ndarray:
 
 def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer | None = None) -> dict:
     t_start = time.perf_counter()
-    for k in ("site", "viewer"):
-        if k not in inputs:
-            raise BadInput(f"viewer_check: missing input {k!r} (got {sorted(inputs)})")
-    unknown = sorted(set(inputs) - {"site", "viewer", "scene"})
-    if unknown:
-        raise BadInput(f"viewer_check: unknown input {unknown[0]!r} (expected site, viewer, scene)")
+    check_inputs(inputs, "viewer_check", ["site", "viewer"], ["scene"])
     ok, why = available()
     if not ok:  # the machine, not the input: never a rollback of the run; retried (another node may have it)
         raise FileNotFoundError(f"viewer_check: {why} on {os.uname().nodename}")
