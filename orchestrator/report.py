@@ -256,9 +256,12 @@ def collect(store, run: Mapping[str, Any], extra: Mapping[str, Any] | None = Non
                           "psnr_trained_vs_gt": _num(bl.get("psnr_trained_vs_gt")),
                           "wall_s": _num(n.get("wall_s"))})
         rows = metrics.get("browser_vs_reference")
+        shots: list = []
         if not isinstance(rows, list):
             rows = _json_file(store, tree, "browser_vs_reference.json")
-            rows = rows.get("views") if isinstance(rows, dict) else rows
+            if isinstance(rows, dict):
+                shots = [f for f in rows.get("screenshots") or [] if isinstance(f, str)]
+                rows = rows.get("views")
         if isinstance(rows, list):
             browser += [{"node": name, "view": str(r.get("view", r.get("camera", i))), "psnr": _num(r.get("psnr")),
                          "psnr_browser_vs_gt": _num(r.get("psnr_browser_vs_gt")),
@@ -266,11 +269,9 @@ def collect(store, run: Mapping[str, Any], extra: Mapping[str, Any] | None = Non
                          "blocks": len(r["blocks"]) if isinstance(r.get("blocks"), list) else None,
                          "frame_ms": _num(r.get("frame_ms"))}
                         for i, r in enumerate(rows) if isinstance(r, dict)]
-        if tree is not None:
-            shots = [f for f in tree.files if f.startswith("screenshots/") and f.endswith(".png")]
-            first = ["screenshots/view.png", "screenshots/blocks.png", "screenshots/far.png"]  # viewer_check's
-            shots.sort(key=lambda f: (first.index(f) if f in first else len(first), f))
-            screenshots += [{"node": name, "name": f, "digest": tree.files[f].digest} for f in shots]
+        if tree is not None:  # in the order the check lists them
+            screenshots += [{"node": name, "name": f, "digest": tree.files[f].digest} for f in shots
+                            if f in tree.files]
         if n.get("stage") == "package" or (tree is not None and "manifest.json" in tree.files
                                            and "report.json" in tree.files):
             rep = _json_file(store, tree, "report.json") or {}

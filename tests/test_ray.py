@@ -59,6 +59,9 @@ def test_embedded_run_then_rerun_from_cache(tmp_path):
         table = json.loads((tmp_path / "report" / "report.json").read_text())
         assert [r["psnr"] for r in table["browser_vs_reference"]] == [rows[0]["psnr"]]
         assert table["plots"]["browser_vs_reference"]
+        listed = [s["name"] for s in table["screenshots"]]  # the check's order, copied beside the page
+        assert listed == [f"screenshots/{n}" for n in ("view.png", "blocks.png", "far.png") if n in shots]
+        assert all((tmp_path / "report" / s["file"]).is_file() for s in table["screenshots"])
 
 
 def _get(url, token, timeout=10):

@@ -19,7 +19,7 @@ Output:
 
     browser_vs_reference.json   {"views": [{view, psnr, psnr_browser_vs_gt, psnr_reference_vs_gt,
                                  blocks, levels, cut_matches, width, height, first_s, frame_ms}],
-                                 "chromium", "gl", "accum", "psnr_min"}
+                                 "chromium", "gl", "accum", "psnr_min", "screenshots": [paths]}
     views/<view>_{browser,reference}.png   the compared images (8-bit)
     screenshots/*.png           the viewer page (canvas and HUD) at ``screenshot_size``: ``view``
                                 (the first held-out camera), ``blocks`` (the same with level
@@ -54,7 +54,7 @@ from workers.common import (BadInput, Checkpointer, add_recipe_args, check_input
                             empty_output, load_recipe, read_json, write_json)
 
 STAGE = "viewer_check"
-VERSION = 1
+VERSION = 2  # 2: browser_vs_reference.json lists the screenshots
 CHROME_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
                "--disable-background-networking", "--disable-component-update", "--disable-sync",
                "--no-first-run", "--disable-quic"]
@@ -337,7 +337,8 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
         finally:
             page.close()
         shots = screenshots(url, manifest, views[0], recipe.screenshot_size, out / "screenshots")
-    write_json(out / "browser_vs_reference.json", {"views": rows, **meta, "psnr_min": recipe.psnr_min})
+    write_json(out / "browser_vs_reference.json", {"views": rows, **meta, "psnr_min": recipe.psnr_min,
+                                                   "screenshots": [p.relative_to(out).as_posix() for p in shots]})
     worst = min(rows, key=lambda r: r["psnr"])
     bad = [r for r in rows if not r["cut_matches"]]
     if bad:
