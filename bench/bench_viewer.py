@@ -33,12 +33,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.docs import DOC, write_section  # noqa: E402
-
 from bench import viewer_scene as vs  # noqa: E402
-from workers.viewer_check import CHROME_ARGS, chromium_path  # noqa: E402
-
-CHROMIUM = chromium_path()
+from bench.docs import DOC, write_section  # noqa: E402
+from workers.viewer_check import available  # noqa: E402
 
 HEADING = "## Viewer"
 TRAINED = ROOT / "configs" / "scenes" / "toycity"  # what `python -m orchestrator run configs/toycity.yaml` exports
@@ -57,29 +54,6 @@ def demo_scene(path: Path, S: int = 32, T: int = 64, rays_side: int = 20) -> Pat
         print(f"building the demo scene in {path} (S={S}, T={T}) ...", file=sys.stderr)
         vs.build_scene(path, S=S, T=T, rays_side=rays_side)
     return path
-
-
-def _launch(p):
-    return p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROME_ARGS)
-
-
-def _open(browser, url, w, h, query=""):
-    page = browser.new_page(viewport={"width": max(w, 200) + 20, "height": max(h, 150) + 20})
-    errors = []
-    page.on("pageerror", lambda e: errors.append(str(e)))
-    page.goto(f"{url}/viewer/index.html?static=1&deterministic=1&w={w}&h={h}{query}")
-    info = page.evaluate("window.cityweb.ready")
-    if errors:
-        raise RuntimeError(f"viewer errors: {errors}")
-    return page, info
-
-
-def gl_renderer(page) -> str:
-    return page.evaluate("""() => {
-        const gl = document.createElement('canvas').getContext('webgl2');
-        const e = gl.getExtension('WEBGL_debug_renderer_info');
-        return e ? gl.getParameter(e.UNMASKED_RENDERER_WEBGL) : gl.getParameter(gl.RENDERER);
-    }""")
 
 
 def analytic_cameras() -> dict[str, tuple[np.ndarray, float]]:
@@ -101,42 +75,43 @@ def scene_cameras(scene: Path) -> dict[str, tuple[np.ndarray, float]]:
     return out
 
 
+def _view(name: str, c2w: np.ndarray, w: int, h: int, fov: float):
+    from workers.viewer_check import View
+
+    k = vs.intrinsics(w, h, fov)
+    return View(name, np.asarray(c2w, dtype=np.float64), w, h, k["fx"], k["fy"], k["cx"], k["cy"])
+
+
 def run_bench(scenes: list[tuple[Path, dict]], sizes, frames: int, exact: bool) -> dict:
-    load0 = os.getloadavg()[0]
-    from playwright.sync_api import sync_playwright
-
     from orchestrator.serve import serve
+    from workers.viewer_check import Browser
 
+    load0 = os.getloadavg()[0]
     rows = []
     meta = {}
-    with sync_playwright() as p:
-        b = _launch(p)
-        meta["chromium"] = b.version
-        for scene, cameras in scenes:
-            srv = serve(scene, "127.0.0.1", 0)
-            try:
-                for w, h in sizes:
-                    for filt in ([False, True] if exact else [False]):
-                        page, info = _open(b, srv.url, w, h, "&hud=0" + ("&exact_filter=1" if filt else ""))
-                        meta["gl"] = gl_renderer(page)
-                        meta["accum"] = info["accumFormat"]
+    for scene, cameras in scenes:
+        srv = serve(scene, "127.0.0.1", 0)
+        try:
+            for w, h in sizes:
+                for filt in ([False, True] if exact else [False]):
+                    b = Browser(srv.url, w, h, query="&exact_filter=1" if filt else "")
+                    try:
+                        meta.update(chromium=b.browser.version, gl=b.gl(), accum=b.info["accumFormat"])
                         for name, (c2w, fov) in cameras.items():
-                            k = vs.intrinsics(w, h, fov)
                             t0 = time.perf_counter()
-                            st = page.evaluate("([p, k]) => { window.cityweb.setCamera(p, k); "
-                                               "return window.cityweb.renderOnce(); }", [c2w.tolist(), k])
+                            st = b.draw(_view(name, c2w, w, h, fov))
                             first = time.perf_counter() - t0
-                            r = page.evaluate("(n) => window.cityweb.benchmark(n)", frames)
                             rows.append({"scene": scene.name, "camera": name, "w": w, "h": h, "exact_filter": filt,
                                          "blocks": len(st["drawn"]), "levels": st["levelsDrawn"],
                                          "resident_mb": st["residentBytes"] / 2 ** 20,
-                                         "fetched_mb": st["bytesFetched"] / 2 ** 20, "first_s": first, **r})
+                                         "fetched_mb": st["bytesFetched"] / 2 ** 20, "first_s": first,
+                                         **b.benchmark(frames)})
                             print(json.dumps(rows[-1]), file=sys.stderr)
-                        page.close()
-            finally:
-                srv.shutdown()
-                srv.server_close()
-        b.close()
+                    finally:
+                        b.close()
+        finally:
+            srv.shutdown()
+            srv.server_close()
     meta["load"] = (load0, os.getloadavg()[0])
     return {"rows": rows, **meta}
 
@@ -186,38 +161,30 @@ def section(res: dict, scenes: list[Path], frames: int) -> str:
 
 
 def screenshots(scene: Path, out: Path, w: int = 640, h: int = 400) -> list[Path]:
-    """docs/viewer-*.png: the viewer page (canvas and HUD) on fixed views of the demo scene."""
-    from playwright.sync_api import sync_playwright
-
+    """docs/viewer-*.png: the viewer page (canvas and HUD) on fixed views of the analytic city."""
     from orchestrator.serve import serve
+    from workers.viewer_check import Browser
 
     out.mkdir(parents=True, exist_ok=True)
     shots = [
-        ("viewer-overview.png", CAMERAS["overview"], False),
-        ("viewer-levels.png", ((-5.5, -5.5, 2.2), (0.5, 0.5, 0.0)), True),
-        ("viewer-street.png", ((2.5, -4.5, 1.2), (0.2, 0.5, 0.3)), False),
+        (out / "viewer-overview.png", _view("overview", vs.look_at(*CAMERAS["overview"]), w, h, 50.0), False),
+        (out / "viewer-levels.png", _view("levels", vs.look_at((-5.5, -5.5, 2.2), (0.5, 0.5, 0.0)), w, h, 50.0),
+         True),
+        (out / "viewer-street.png", _view("street", vs.look_at((2.5, -4.5, 1.2), (0.2, 0.5, 0.3)), w, h, 50.0),
+         False),
     ]
     srv = serve(scene, "127.0.0.1", 0)
-    paths = []
     try:
-        with sync_playwright() as p:
-            b = _launch(p)
-            page = b.new_page(viewport={"width": w, "height": h})
-            page.goto(f"{srv.url}/viewer/index.html?static=1&deterministic=1&w={w}&h={h}")
-            page.evaluate("window.cityweb.ready")
-            for name, (eye, target), levels in shots:
-                page.evaluate(f"window.cityweb.setLevelColors({'true' if levels else 'false'})")
-                page.evaluate("([p, k]) => { window.cityweb.setCamera(p, k); return window.cityweb.renderOnce(); }",
-                              [vs.look_at(eye, target).tolist(), vs.intrinsics(w, h, 50.0)])
-                page.evaluate("window.cityweb.renderOnce()")  # the HUD shows this frame's time
-                path = out / name
-                page.screenshot(path=str(path), timeout=300_000)
-                paths.append(path)
-                print(f"wrote {path}", file=sys.stderr)
+        b = Browser(srv.url, w, h, hud=True)
+        try:
+            paths = b.screenshots(shots)
+        finally:
             b.close()
     finally:
         srv.shutdown()
         srv.server_close()
+    for path in paths:
+        print(f"wrote {path}", file=sys.stderr)
     return paths
 
 
@@ -233,8 +200,9 @@ def main(argv=None) -> int:
     ap.add_argument("--write", action="store_true", help=f"write the section into {DOC}")
     ap.add_argument("--screenshots", type=Path, metavar="DIR", help="write viewer-*.png there instead of timing")
     args = ap.parse_args(argv)
-    if not os.path.exists(CHROMIUM):
-        print(f"error: {CHROMIUM} not found", file=sys.stderr)
+    ok, why = available()
+    if not ok:
+        print(f"error: {why}", file=sys.stderr)
         return 2
     if args.screenshots:
         # the screenshots use a finer bake of the same city (S=64, T=128)

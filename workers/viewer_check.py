@@ -189,7 +189,7 @@ class Browser:
     """One headless Chromium page on the served site: ``draw`` renders a view and returns the viewer's
     frame stats, ``pixels`` reads the float image back."""
 
-    def __init__(self, url: str, width: int, height: int, hud: bool = False):
+    def __init__(self, url: str, width: int, height: int, hud: bool = False, query: str = ""):
         from playwright.sync_api import Error as PlaywrightError, sync_playwright
 
         self._pw = sync_playwright().start()
@@ -202,7 +202,7 @@ class Browser:
             self.errors: list[str] = []
             self.page.on("pageerror", lambda e: self.errors.append(str(e)))
             self.page.goto(f"{url}/viewer/index.html?manifest=/scene/manifest.json&static=1&deterministic=1"
-                           f"&w={width}&h={height}&hud={int(hud)}")
+                           f"&w={width}&h={height}&hud={int(hud)}{query}")
             self.info = self.page.evaluate("window.cityweb.ready")
             self._raise_errors()
         except PlaywrightError as e:
@@ -236,8 +236,20 @@ class Browser:
         px = self.page.evaluate("() => window.cityweb.readPixels()")
         return np.asarray(px["data"], dtype=np.float32).reshape(px["height"], px["width"], 4)[..., :3]
 
-    def frame_ms(self, n: int = 3) -> float:
-        return float(self.page.evaluate("(n) => window.cityweb.benchmark(n)", n)["medianMs"])
+    def benchmark(self, n: int = 3) -> dict:
+        """``n`` timed frames of the current view: meanMs, medianMs, minMs, maxMs."""
+        return self.page.evaluate("(n) => window.cityweb.benchmark(n)", n)
+
+    def screenshots(self, shots: list[tuple[Path, View, bool]]) -> list[Path]:
+        """The page (canvas and HUD) as PNG for each (path, view, level colours); the page is resized
+        to the views' canvas (all of one size)."""
+        w, h = shots[0][1].width, shots[0][1].height
+        self.page.set_viewport_size({"width": w, "height": h})
+        for path, view, colors in shots:
+            self.draw(view, level_colors=colors)
+            self.page.evaluate("window.cityweb.renderOnce()")  # the HUD shows this frame's time
+            self.page.screenshot(path=str(path), timeout=300_000)
+        return [path for path, _, _ in shots]
 
     def close(self) -> None:
         try:
@@ -313,7 +325,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
                 if not st["complete"]:
                     raise RuntimeError(f"viewer_check: view {v.name}: the frame is incomplete ({st})")
                 img = page.pixels()
-                ms = page.frame_ms()
+                ms = float(page.benchmark()["medianMs"])
                 ids = [d["id"] for d in st["drawn"]]
                 sel = [blocks[index[i]] for i in ids]
                 ref = br.render_camera(sel, v.K(), v.c2w, v.width, v.height, package.scene_mlp(manifest, sel),
@@ -360,22 +372,15 @@ def screenshots(url: str, manifest: dict, first: View, size: tuple[int, int], fo
         return []
     folder.mkdir(parents=True)
     view = first.resized(w, h)
-    shots = [("view", view, False), ("blocks", view, True)]
+    shots = [(folder / "view.png", view, False), (folder / "blocks.png", view, True)]
     far = far_view(manifest, first, w, h)
     if far is not None:
-        shots.append(("far", far, True))
+        shots.append((folder / "far.png", far, True))
     b = Browser(url, w, h, hud=True)
-    paths = []
     try:
-        b.page.set_viewport_size({"width": w, "height": h})
-        for name, v, colors in shots:
-            b.draw(v, level_colors=colors)
-            b.page.evaluate("window.cityweb.renderOnce()")  # the HUD shows this frame's time
-            paths.append(folder / f"{name}.png")
-            b.page.screenshot(path=str(paths[-1]), timeout=300_000)
+        return b.screenshots(shots)
     finally:
         b.close()
-    return paths
 
 
 def main(argv: list[str] | None = None) -> int:
