@@ -111,6 +111,12 @@ class Config:
     ray: RayConfig = doc("Ray connection", default_factory=RayConfig)
     resources: StageResources = doc("resources per stage", default_factory=StageResources)
 
+    def validate(self):
+        if self.browser_check == "on":  # refused with the config, before a store or Ray is touched
+            ok, why = viewer_check.available()
+            if not ok:
+                raise BadInput(f"browser_check: on, but {why}")
+
 
 def load(path: str | Path) -> tuple[Config, Path]:
     """Read a config file; returns the config and the folder relative paths are resolved from."""

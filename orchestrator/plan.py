@@ -14,7 +14,7 @@ from typing import Any, Callable
 
 from orchestrator.config import Config, Resources
 from workers import lod_distill, refine, viewer_check
-from workers.common import BadInput, read_json
+from workers.common import read_json
 
 VIEWER_DIR = Path(__file__).resolve().parents[1] / "viewer"
 
@@ -56,10 +56,6 @@ def build(cfg: Config, base: Path) -> Plan:
                           external={"source": str(source)}))
         left_out.append({"what": "synth", "reason": f"the photos come from {source}"})
     nodes.append(Node("partition", "partition", cfg.partition, {"scene": "ingest"}, res.partition))
-    if cfg.browser_check == "on":
-        ok, why = viewer_check.available()
-        if not ok:
-            raise BadInput(f"browser_check: on, but {why}")
     return Plan(nodes, left_out)
 
 

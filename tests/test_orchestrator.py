@@ -139,3 +139,17 @@ def test_plan_prints_blocks_and_left_out(tmp_path):
     out = proc.stdout
     assert "train_block[L0_0_0]" in out and "train_block[L0_1_0]" in out
     assert "2x1 grid" in out and "left out:" in out
+
+
+def test_browser_check_on_without_chromium_is_one_line_and_writes_nothing(tmp_path):
+    """``browser_check: on`` on a machine without Chromium refuses to start, before any work."""
+    path = tiny_config(tmp_path, browser_check="on")
+    env = {**__import__("os").environ, "CITYWEB_CHROMIUM": str(tmp_path / "no-chromium")}
+    proc = subprocess.run([sys.executable, "-m", "orchestrator", "run", str(path)], capture_output=True,
+                          text=True, cwd=tmp_path, env=env, timeout=300)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "browser_check: on, but" in lines[0] and "no-chromium not found" in lines[0]
+    assert not (tmp_path / "store").exists()
+    cfg, base = config.load(tiny_config(tmp_path, browser_check="auto"))
+    assert planmod.build(cfg, base).nodes  # auto: no refusal (the check is left out at expansion)
