@@ -40,6 +40,7 @@ class State(str, enum.Enum):
 
 
 TERMINAL = {State.CACHED, State.DONE, State.FAILED, State.CANCELLED}
+LIVE_POLL_S = 5.0  # how often the driver reads running nodes' live metrics into the run record
 
 
 class TransientError(Exception):
@@ -60,6 +61,7 @@ class NodeRun:
     node_id: str | None = None   # the Ray node that computed it
     started: float | None = None  # epoch seconds of the task body's start and end (computed nodes)
     ended: float | None = None
+    live: dict = field(default_factory=dict)  # newest step/loss/PSNR the task published
 
 
 def should_retry(error: BaseException, attempts: int, max_retries: int) -> bool:
@@ -88,10 +90,12 @@ def node_key(node: Node, input_digests: dict[str, str]) -> str:
 
 
 def execute(store_url: str, stage_name: str, recipe: dict, inputs: dict[str, str], key: str,
-            name: str) -> dict:
+            name: str, run_id: str | None = None) -> dict:
     """The body of every task: materialize inputs, run the stage, store its output, record it.
 
     ``inputs`` maps input names to a digest, or ``digest/path`` for a folder inside an artifact.
+    While the stage runs, its newest metrics go to the store's live record of ``run_id``; the
+    final ones come back as ``live`` (docs/metrics.md).
 
     Runs inside a Ray worker or in-process (``plan`` and tests); identical either way.
     """
@@ -111,7 +115,8 @@ def execute(store_url: str, stage_name: str, recipe: dict, inputs: dict[str, str
     out.mkdir()
     t0 = time.time()
     try:
-        with monitor.watch_log(out / "log.jsonl", name):
+        sink = (lambda values: store.put_live(run_id, name, values)) if run_id else None
+        with monitor.watch_log(out / "log.jsonl", name, sink=sink) as live:
             ckpt = store.checkpointer(key, claim=True)  # fences any older attempt still running
             metrics = stage.run(rec, folders, out, ckpt=ckpt) or {}
         wall = time.time() - t0
@@ -119,7 +124,7 @@ def execute(store_url: str, stage_name: str, recipe: dict, inputs: dict[str, str
         digest = store.put_tree(out)
         store.put_action(key, digest, metrics=metrics, wall_s=wall, ray_task_id=_task_id())
         return {"digest": digest, "metrics": metrics, "wall_s": wall, "node_id": _node_id(),
-                "started": t0, "ended": time.time()}
+                "started": t0, "ended": time.time(), "live": dict(live)}
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
@@ -263,6 +268,7 @@ class Driver:
             "state": r.state.value, "stage": r.node.stage, "block": r.node.block, "key": r.key,
             "outputs": r.digest, "inputs": sorted(d.split("/")[0] for d in self._inputs(r).values()), "wall_s": round(r.wall_s, 3), "attempts": r.attempts,
             "metrics": r.metrics, "error": r.error, "node_id": r.node_id,
+            **({"live": r.live} if r.live else {}),
             **({"started": r.started, "ended": r.ended} if r.ended is not None else {})}
             for name, r in self.runs.items()})
         self.on_change(self)
@@ -312,7 +318,8 @@ class Driver:
                 return self._reject(r, BadInput(f"{v}: the dataset changed while the run started"))
         r.attempts += 1
         r.state = State.RUNNING
-        args = (self.store.url, r.node.stage, to_dict(r.node.recipe), inputs, r.key, r.node.name)
+        args = (self.store.url, r.node.stage, to_dict(r.node.recipe), inputs, r.key, r.node.name,
+                self.run_id)
         self._record()
         if not self.use_ray:
             self._collect(r, lambda: execute(*args))
@@ -348,12 +355,29 @@ class Driver:
                 self._start(r, inflight)
             if inflight:
                 import ray
-                done, _ = ray.wait(list(inflight), num_returns=1)
+                done, _ = ray.wait(list(inflight), num_returns=1, timeout=LIVE_POLL_S)
+                if not done:
+                    self._read_live(inflight.values())
+                    continue
                 r = inflight.pop(done[0])
                 self._collect(r, lambda: ray.get(done[0]))
                 self._record()
             elif not ready:
                 return self.runs
+
+    def _read_live(self, running) -> None:
+        """Copy the running nodes' newest published metrics into their run record."""
+        try:
+            live = self.store.live(self.run_id)
+        except (OSError, StoreError):
+            return
+        changed = False
+        for r in running:
+            values = live.get(r.node.name)
+            if values and values != r.live:
+                r.live, changed = values, True
+        if changed:
+            self._record()
 
     def _collect(self, r: NodeRun, get: Callable[[], dict]) -> None:
         try:
@@ -373,6 +397,7 @@ class Driver:
             monitor.count_node(r.node.stage, "failed")
             return
         r.node_id, r.started, r.ended = out.get("node_id"), out.get("started"), out.get("ended")
+        r.live = out.get("live") or r.live
         self._finish(r, out["digest"], out["metrics"], out["wall_s"], State.DONE)
 
 
@@ -403,6 +428,7 @@ def discard_run(store: Store, run_id: str, runs: dict[str, NodeRun],
         if r.key and r.state is State.DONE:
             io.remove(store._act(r.key))
     io.remove(f"runs/{run_id}.json")
+    store.drop_live(run_id)
     candidates = set()
     for d in trees:
         candidates.add(d)

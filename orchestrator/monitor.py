@@ -9,16 +9,52 @@ from __future__ import annotations
 
 import contextlib
 import json
+import re
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
-_METRICS: dict = {}
+@dataclass(frozen=True)
+class Metric:
+    """One custom metric of the dashboard (docs/metrics.md lists them with their exported names).
+
+    ``field`` is the key of a training log record that feeds a gauge (None for the node counter).
+    """
+
+    name: str
+    kind: str            # "gauge" or "counter"
+    description: str
+    tags: tuple[str, ...]
+    field: str | None = None
+
+    def exported(self) -> tuple[str, ...]:
+        """The names Ray's Prometheus endpoint may give this metric, canonical first.
+
+        Ray declares every custom metric with the unit "1" and the exporter decides what that
+        becomes: opentelemetry-exporter-prometheus >= 0.43 drops it (``ray_cityweb_eval_psnr``),
+        0.42b0 with prometheus_client appends it (``ray_cityweb_eval_psnr_1``). Counters end in
+        ``_total`` after the unit. Example: ``NODES.exported()`` ->
+        ``("ray_cityweb_nodes_total", "ray_cityweb_nodes_1_total")``.
+        """
+        base = f"ray_{self.name}"
+        end = "_total" if self.kind == "counter" else ""
+        return (f"{base}{end}", f"{base}_1{end}")
+
+
+STEP = Metric("cityweb_step", "gauge", "training step of a node", ("node",), "step")
+LOSS = Metric("cityweb_loss", "gauge", "training loss of a node", ("node",), "loss")
+PSNR = Metric("cityweb_eval_psnr", "gauge", "held-out PSNR (dB) of a node", ("node",), "psnr")
+NODES = Metric("cityweb_nodes", "counter", "graph nodes finished, by outcome", ("stage", "outcome"))
+METRICS = (STEP, LOSS, PSNR, NODES)
+GAUGES = tuple(m for m in METRICS if m.kind == "gauge")
+
+_LIVE: dict[str, object] = {}
 
 
 def _ray_metrics():
-    """Metric objects, created once per process, only when Ray is up (else None)."""
+    """Ray metric objects by name, created once per process, only when Ray is up (else None)."""
     try:
         import ray
         from ray.util import metrics
@@ -26,36 +62,67 @@ def _ray_metrics():
         return None
     if not ray.is_initialized():
         return None
-    if not _METRICS:
-        _METRICS["step"] = metrics.Gauge("cityweb_step", "training step of a node", tag_keys=("node",))
-        _METRICS["loss"] = metrics.Gauge("cityweb_loss", "training loss of a node", tag_keys=("node",))
-        _METRICS["psnr"] = metrics.Gauge("cityweb_eval_psnr", "held-out PSNR (dB) of a node",
-                                         tag_keys=("node",))
-        _METRICS["nodes"] = metrics.Counter("cityweb_nodes", "graph nodes finished, by outcome",
-                                            tag_keys=("stage", "outcome"))
-    return _METRICS
+    if not _LIVE:
+        for m in METRICS:
+            cls = metrics.Gauge if m.kind == "gauge" else metrics.Counter
+            _LIVE[m.name] = cls(m.name, m.description, tag_keys=m.tags)
+    return _LIVE
+
+
+def scrape(text: str, metric: Metric, **tags: str) -> list[float]:
+    """Values of ``metric`` in a Prometheus text exposition, under any of its exported names,
+    from the samples whose labels include ``tags``.
+
+    >>> scrape('ray_cityweb_eval_psnr_1{node="a",x="y"} 21.5', PSNR, node="a")
+    [21.5]
+    """
+    names = metric.exported()
+    out = []
+    for line in text.splitlines():
+        head, _, value = line.rpartition(" ")
+        name, brace, labels = head.partition("{")
+        if name not in names or (labels and not brace):
+            continue
+        found = dict(_LABEL.findall(labels))
+        if all(found.get(k) == v for k, v in tags.items()):
+            with contextlib.suppress(ValueError):
+                out.append(float(value))
+    return out
+
+
+_LABEL = re.compile(r'(\w+)="((?:[^"\\]|\\.)*)"')
+
+
+def latest(record: dict) -> dict:
+    """The fields of a log record that the gauges publish (numbers only)."""
+    return {m.field: float(record[m.field]) for m in GAUGES
+            if isinstance(record.get(m.field), (int, float)) and not isinstance(record[m.field], bool)}
 
 
 def publish(node: str, record: dict) -> None:
     m = _ray_metrics()
     if m is None:
         return
-    for name in ("step", "loss", "psnr"):
-        value = record.get(name)
-        if isinstance(value, (int, float)):
-            m[name].set(float(value), tags={"node": node})
+    for metric in GAUGES:
+        value = latest(record).get(metric.field)
+        if value is not None:
+            m[metric.name].set(value, tags={"node": node})
 
 
 def count_node(stage: str, outcome: str) -> None:
     m = _ray_metrics()
     if m is not None:
-        m["nodes"].inc(1.0, tags={"stage": stage, "outcome": outcome})
+        m[NODES.name].inc(1.0, tags={"stage": stage, "outcome": outcome})
 
 
 @contextlib.contextmanager
-def watch_log(path: Path, node: str, every_s: float = 1.0):
-    """Tail ``path`` (JSON lines) while the body runs and publish each new record."""
+def watch_log(path: Path, node: str, every_s: float = 1.0, sink=None):
+    """Tail ``path`` (JSON lines) while the body runs: publish each new record as gauges, and keep
+    the newest value of every gauge in the dict this yields (the node's final values once the body
+    ends). ``sink(values)`` (the store's live record) is called whenever they change; its errors
+    never reach the stage, a lost update is superseded by the next."""
     stop = threading.Event()
+    values: dict = {}
 
     def tail():
         offset = 0
@@ -69,16 +136,27 @@ def watch_log(path: Path, node: str, every_s: float = 1.0):
                 chunk = b""
             complete = chunk[: chunk.rfind(b"\n") + 1]
             offset += len(complete)
+            changed = False
             for line in complete.splitlines():
-                with contextlib.suppress(ValueError):
-                    publish(node, json.loads(line))
+                try:
+                    record = json.loads(line)
+                except ValueError:
+                    continue
+                if isinstance(record, dict):
+                    publish(node, record)
+                    new = latest(record)
+                    changed |= bool(new)
+                    values.update(new)
+            if changed and sink is not None:
+                with contextlib.suppress(Exception):
+                    sink(dict(values))
             if final:
                 return
 
     thread = threading.Thread(target=tail, daemon=True, name=f"watch-{node}")
     thread.start()
     try:
-        yield
+        yield values
     finally:
         stop.set()
         thread.join(timeout=5)

@@ -9,6 +9,8 @@ Layout under the store root (Bazel's remote cache split into blobs and action re
                            ray_task_id, created}
     runs/<run_id>.json     run records: state, meta, every node with its state, key and outputs
     refs/<name>.json       names of runs ("paper", "last-good"): named runs are gc roots
+    live/<run_id>/<node>   the newest metrics a running node's task published (step, loss, PSNR),
+                           written by the task, read by the driver; gone when the run ends
     checkpoints/<key>/     eEEEEEE_step_NNNNNNNNNNNN.json pointers to checkpoint trees of a running
                            stage, written by attempt epoch E; claim_EEEEEE_<token>.json: the
                            attempts that claimed the key (the newest one fences the others)
@@ -508,6 +510,12 @@ def _now() -> float:
     return time.time()
 
 
+def _live_rel(run_id: str, node: str) -> str:
+    """A node's live record: node names (``train_block[L0_0_0]``) made file-name safe and unique."""
+    safe = re.sub(r"[^A-Za-z0-9._-]", "_", node)[:80]
+    return f"live/{run_id}/{safe}-{hash_bytes(node.encode())[-12:]}.json"
+
+
 def _json(obj: Any) -> bytes:
     return json.dumps(obj, indent=1, sort_keys=True, allow_nan=False).encode("utf-8") + b"\n"
 
@@ -885,7 +893,29 @@ class Store:
         rec["state"] = state
         rec["updated"] = rec["finished"] = _now()
         self._io.write_atomic(f"runs/{run_id}.json", _json(rec))
+        self.drop_live(run_id)  # the driver kept each node's final values in the record
         return rec
+
+    def put_live(self, run_id: str, node: str, values: Mapping[str, Any]) -> None:
+        """The newest metrics of a running node (written by its task, many times; read by the
+        driver). Live records hold no digests: they never keep anything alive."""
+        self._io.write_atomic(_live_rel(self._name(run_id, "run id"), node),
+                              _json({"node": node, "values": dict(values), "at": _now()}))
+
+    def live(self, run_id: str) -> dict[str, dict]:
+        """{node: newest published values} of a run's running nodes."""
+        out = {}
+        folder = f"live/{self._name(run_id, 'run id')}"
+        for fname in self._io.listdir(folder):
+            try:
+                rec = json.loads(self._io.read_bytes(f"{folder}/{fname}"))
+                out[str(rec["node"])] = dict(rec["values"])
+            except (FileNotFoundError, ValueError, KeyError, TypeError, UnicodeDecodeError):
+                continue
+        return out
+
+    def drop_live(self, run_id: str) -> None:
+        self._io.remove_tree(f"live/{self._name(run_id, 'run id')}")
 
     def driver_gone(self, rec: Mapping[str, Any]) -> bool:
         """Whether a ``running`` run's driver is known to be dead: the record was begun on this host

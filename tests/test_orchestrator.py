@@ -1,6 +1,7 @@
 """The control plane on real stages: cache keys, cache hits, reruns, and the CLI's errors."""
 
 import dataclasses
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -65,6 +66,14 @@ def test_rerun_hits_cache_and_recipe_change_recomputes_only_dependents(tmp_path)
     sched = report.schedule(rec["nodes"], rec["created"])
     assert all(v["measured"] for v in sched.values())
     assert sched["package"]["start"] >= max(sched[b]["end"] for b in ("bake[L0_0_0]", "bake[L0_1_0]"))
+    # the training nodes' final published metrics stay in the run record (docs/metrics.md)
+    logs = {b: [json.loads(x) for x in (store.materialize(first[b].digest) / "log.jsonl")
+                .read_text().splitlines()] for b in ("train_block[L0_0_0]", "train_block[L0_1_0]")}
+    for b, lines in logs.items():
+        last_eval = [x for x in lines if "psnr" in x][-1]
+        assert rec["nodes"][b]["live"]["psnr"] == pytest.approx(last_eval["psnr"])
+        assert rec["nodes"][b]["live"]["step"] == max(x["step"] for x in lines if "step" in x)
+    assert not store.live("r1")  # the run ended: nothing left in live/
     second, _ = run_inline(path, "r2")
     assert counts(second) == {State.DONE: 0, State.CACHED: 9, State.FAILED: 0}
     # A bake setting reruns the bakes; the package reruns only if a baked artifact changed
@@ -153,3 +162,78 @@ def test_browser_check_on_without_chromium_is_one_line_and_writes_nothing(tmp_pa
     assert not (tmp_path / "store").exists()
     cfg, base = config.load(tiny_config(tmp_path, browser_check="auto"))
     assert planmod.build(cfg, base).nodes  # auto: no refusal (the check is left out at expansion)
+
+
+# ------------------------------------------------------------- the cost model's scheduler (D5)
+
+def _reference_makespan(tasks, n_gpus, trace):
+    """The scheduler before it kept one heap per GPU count: every start rescans all ready tasks in
+    priority order (quadratic in the blocks), kept to pin the fast one's results."""
+    import heapq
+    import math
+
+    by = {t.name: t for t in tasks}
+    succ = {t.name: [] for t in tasks}
+    for t in tasks:
+        for d in t.deps:
+            succ[d].append(t.name)
+    bottom = {}
+
+    def level(name):
+        if name not in bottom:
+            bottom[name] = by[name].seconds + max((level(s) for s in succ[name]), default=0.0)
+        return bottom[name]
+
+    need = {t.name: 0 if t.gpus <= 0 else int(math.ceil(min(t.gpus, n_gpus))) for t in tasks}
+    waiting = {t.name: len(t.deps) for t in tasks}
+    ready = [(-level(t.name), t.name) for t in tasks if not t.deps]
+    heapq.heapify(ready)
+    running, free, now, done = [], n_gpus, 0.0, 0
+    while done < len(tasks):
+        blocked = []
+        while ready:
+            prio, name = heapq.heappop(ready)
+            if need[name] <= free:
+                free -= need[name]
+                heapq.heappush(running, (now + by[name].seconds, name, need[name]))
+                trace.append((now, now + by[name].seconds, name, need[name]))
+            else:
+                blocked.append((prio, name))
+        for item in blocked:
+            heapq.heappush(ready, item)
+        end, name, k = heapq.heappop(running)
+        now, free, done = end, free + k, done + 1
+        for s in succ[name]:
+            waiting[s] -= 1
+            if waiting[s] == 0:
+                heapq.heappush(ready, (-level(s), s))
+    return now
+
+
+def _random_dag(rng):
+    """Tasks with few distinct durations (ties in priority and end time) and GPU counts 0 to 3."""
+    from orchestrator.costmodel import Task
+
+    tasks = []
+    for i in range(int(rng.integers(1, 40))):
+        earlier = [t.name for t in tasks]
+        k = int(rng.integers(0, min(len(earlier), 4) + 1))
+        deps = tuple(rng.choice(earlier, size=k, replace=False)) if k else ()
+        tasks.append(Task(f"t{int(rng.integers(0, 10**6)):06d}_{i}", "x", float(rng.integers(1, 5)),
+                          float(rng.choice([0.0, 0.5, 1.0, 1.0, 2.0, 3.0])), tuple(map(str, deps))))
+    rng.shuffle(tasks)
+    return tasks
+
+
+def test_makespan_matches_the_reference_scheduler_on_random_dags():
+    import numpy as np
+
+    from orchestrator import costmodel
+
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        tasks = _random_dag(rng)
+        for n in (1, 2, 3, 5):
+            want, got = [], []
+            assert costmodel.makespan(tasks, n, trace=got) == _reference_makespan(tasks, n, want)
+            assert got == want

@@ -114,15 +114,19 @@ def test_job_submit_on_loopback_cluster(tmp_path, loopback_cluster):
                for j in jobs)
     with pytest.raises(urllib.error.HTTPError):
         urllib.request.urlopen(f"{c['dashboard']}/api/jobs/", timeout=10)
-    # A per-block custom metric reaches the node's Prometheus endpoint.
+    # A per-block custom metric reaches the node's Prometheus endpoint, under whichever name the
+    # installed exporter gives it (orchestrator.monitor.Metric.exported, docs/metrics.md).
+    from orchestrator import monitor
+
+    node = "train_block[L0_0_0]"
     deadline = time.time() + 90
-    text = ""
-    while time.time() < deadline:
-        text = _get(c["metrics"], c["token"])
-        if 'ray_cityweb_eval_psnr{' in text and 'node="train_block[L0_0_0]"' in text:
-            break
-        time.sleep(3)
-    psnr = [line for line in text.splitlines()
-            if line.startswith("ray_cityweb_eval_psnr{") and "train_block[L0_0_0]" in line]
-    assert psnr, "per-block PSNR metric not exported"
-    assert float(psnr[0].rsplit(" ", 1)[1]) > 0
+    psnr: list[float] = []
+    while time.time() < deadline and not psnr:
+        psnr = monitor.scrape(_get(c["metrics"], c["token"]), monitor.PSNR, node=node)
+        if not psnr:
+            time.sleep(3)
+    assert psnr, f"per-block PSNR metric not exported under any of {monitor.PSNR.exported()}"
+    assert psnr[0] > 0
+    # The run record keeps the same final values, whatever the exporter did with them.
+    live = runs[-1]["nodes"][node]["live"]
+    assert live["psnr"] == pytest.approx(psnr[0]) and live["step"] > 0
