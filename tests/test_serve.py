@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import http.client
 import os
+import select
 import socket
+import threading
+import time
 
 import pytest
 
@@ -12,7 +15,7 @@ from orchestrator import serve as servemod
 
 
 @pytest.fixture()
-def site(tmp_path):
+def site(tmp_path, request):
     scene = tmp_path / "scene"
     (scene / "L0_0_0").mkdir(parents=True)
     (scene / "manifest.json").write_text('{"format": "cityweb.manifest/1"}')
@@ -28,7 +31,8 @@ def site(tmp_path):
     (scene / "escape").symlink_to(tmp_path / "secret.txt")
     (scene / "escape_dir").symlink_to(tmp_path)
     (scene / "inside").symlink_to(scene / "L0_0_0" / "scene_params.json")
-    srv = servemod.serve(scene, "127.0.0.1", 0, viewer_dir=viewer)
+    limits = getattr(request, "param", {})  # indirect parametrisation: threads, timeout, queued
+    srv = servemod.serve(scene, "127.0.0.1", 0, viewer_dir=viewer, **limits)
     yield srv
     srv.shutdown()
     srv.server_close()
@@ -165,3 +169,123 @@ def test_cli_errors_and_parser(tmp_path, capsys):
     args = p.parse_args(["serve", str(tmp_path), "--port", "0"])
     assert args.host == "127.0.0.1" and args.port == 0 and args.fn is servemod.cmd_serve
     assert os.path.isdir(servemod.VIEWER_DIR)
+
+
+def connect(srv) -> socket.socket:
+    return socket.create_connection(srv.server_address[:2], timeout=10)
+
+
+def responses(sock: socket.socket) -> list[tuple[int, dict, bytes]]:
+    """Every response on a connection until the server closes it (framed by Content-Length)."""
+    f = sock.makefile("rb")
+    out = []
+    while status := f.readline():
+        headers = {}
+        while (line := f.readline()) not in (b"\r\n", b""):
+            k, _, v = line.decode("latin-1").partition(":")
+            headers[k.strip().lower()] = v.strip()
+        out.append((int(status.split()[1]), headers, f.read(int(headers.get("content-length", 0)))))
+    return out
+
+
+def closed_within(sock: socket.socket, seconds: float) -> bool:
+    """Whether the server closes the connection (EOF, no bytes) within ``seconds``."""
+    if not select.select([sock], [], [], seconds)[0]:
+        return False
+    try:
+        return sock.recv(1) == b""
+    except ConnectionResetError:
+        return True
+
+
+@pytest.mark.parametrize("target", ["/scene/" + "a" * 300, "/scene/L0_0_0/" + "b" * 300 + "/x.json",
+                                    "/viewer/" + "c" * 300, "/scene/" + "/".join(["d" * 200] * 30)])
+def test_overlong_name_or_path_is_answered(site, target):
+    st, _, _ = raw(site, target)
+    assert st in (404, 414), st
+    assert raw(site, "/scene/manifest.json")[0] == 200
+
+
+def test_post_body_is_not_taken_for_the_next_request(site):
+    smuggled = b"GET /scene/manifest.json HTTP/1.1\r\nHost: x\r\n\r\n"
+    with connect(site) as s:
+        s.sendall(b"POST /scene/manifest.json HTTP/1.1\r\nHost: x\r\nContent-Length: %d\r\n\r\n%s"
+                  b"GET /viewer/main.js HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
+                  % (len(smuggled), smuggled))
+        got = responses(s)
+    assert [st for st, _, _ in got] in ([405], [405, 200]), got
+    assert got[0][1]["allow"] == "GET, HEAD"
+    if len(got) == 1:
+        assert got[0][1]["connection"] == "close"
+    else:
+        assert got[1][2] == b"export const x = 1;\n"  # the GET's own answer, not the smuggled one
+
+
+@pytest.mark.parametrize("header, status", [
+    ("Content-Length: 100000000", 413), ("Transfer-Encoding: chunked", 411),
+    ("Content-Length: 5\r\nContent-Length: 6", 400), ("Content-Length: -1", 400)])
+def test_unframed_or_large_body_is_refused_and_closed(site, header, status):
+    with connect(site) as s:
+        s.sendall(f"POST /scene/manifest.json HTTP/1.1\r\nHost: x\r\n{header}\r\n\r\n".encode())
+        got = responses(s)
+    assert [st for st, _, _ in got] == [status] and got[0][1]["connection"] == "close"
+
+
+@pytest.mark.parametrize("site", [{"threads": 4, "timeout": 0.5}], indirect=True)
+def test_half_sent_requests_do_not_grow_threads(site):
+    base = threading.active_count()  # the pool is already running
+    stalled = [connect(site) for _ in range(64)]
+    try:
+        for s in stalled:
+            s.sendall(b"GET /scene/manif")
+        peak, end = base, time.monotonic() + 0.5
+        while time.monotonic() < end:
+            peak = max(peak, threading.active_count())
+            time.sleep(0.01)
+        assert peak <= base, (peak, base)
+        st, _, body = raw(site, "/scene/manifest.json")  # waits for a worker, then is served
+        assert st == 200 and b"cityweb" in body
+        assert all(closed_within(s, 5) for s in stalled)
+    finally:
+        for s in stalled:
+            s.close()
+    assert threading.active_count() <= base
+
+
+@pytest.mark.parametrize("site", [{"timeout": 0.3}], indirect=True)
+def test_idle_and_trickling_connections_are_closed(site):
+    with connect(site) as s:  # never sends anything
+        assert closed_within(s, 5)
+    host, port = site.server_address[:2]
+    conn = http.client.HTTPConnection(host, port, timeout=10)
+    conn.request("GET", "/scene/manifest.json")
+    r = conn.getresponse()
+    assert r.status == 200 and r.read() and not r.will_close
+    assert closed_within(conn.sock, 5)  # idle keep-alive connection after a response
+    conn.close()
+    with connect(site) as s:  # one byte at a time: the deadline is per request, not per byte
+        end = time.monotonic() + 5
+        for byte in b"GET /scene/manifest.json HTTP/1.1\r\nHost: x" * 10:
+            assert time.monotonic() < end, "trickling connection kept open"
+            try:
+                s.sendall(bytes([byte]))
+            except OSError:  # reset by the server: closed
+                break
+            if closed_within(s, 0.05):
+                break
+        else:
+            pytest.fail("trickling connection kept open")
+
+
+@pytest.mark.parametrize("site", [{"threads": 1, "queued": 1, "timeout": 1.0}], indirect=True)
+def test_connections_beyond_pool_and_queue_get_503(site):
+    host, port = site.server_address[:2]
+    busy = http.client.HTTPConnection(host, port, timeout=10)
+    busy.request("GET", "/scene/manifest.json")  # answered: the one worker now holds this connection
+    assert busy.getresponse().read()
+    with connect(site) as waiting, connect(site) as refused:
+        got = responses(refused)
+        assert [st for st, _, _ in got] == [503] and got[0][1]["connection"] == "close"
+        assert closed_within(waiting, 5)  # it sent nothing: closed at its deadline
+    busy.close()
+    assert raw(site, "/scene/manifest.json")[0] == 200
