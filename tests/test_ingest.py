@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -397,3 +398,133 @@ def test_cli_success_prints_metrics_and_summary(make_capture, tmp_path, capsys):
     metrics = json.loads(out.splitlines()[0])
     assert metrics["n_cameras"] == 20 and metrics["n_eval"] == 5
     assert "20 cameras (15 train, 5 eval)" in out
+
+
+# ---------------------------------- file names, rotations, binary model structure (see test_bad_input.py)
+
+
+def test_image_linked_out_of_the_images_folder_is_refused(make_capture, tmp_path, capsys):
+    cap = make_capture(aerial_world(seed=0))
+    name = cap.world.names[2]
+    img = cap.path / "images" / name
+    outside = tmp_path / "outside.png"
+    shutil.move(img, outside)
+    img.symlink_to(outside)
+    assert_one_line_error(*run_cli(cap.path, tmp_path / "out", capsys=capsys), "images.bin", repr(name),
+                          "link leading out")
+    assert not (tmp_path / "out").exists()
+
+
+def test_image_linked_inside_the_images_folder_is_accepted(make_capture, tmp_path):
+    cap = make_capture(aerial_world(seed=0))
+    img = cap.path / "images" / cap.world.names[2]
+    (cap.path / "images" / "sub").mkdir()
+    shutil.move(img, cap.path / "images" / "sub" / "x.png")
+    img.symlink_to(Path("sub") / "x.png")
+    assert len(ingest_to(cap.path, tmp_path / "scene").cameras) == 20
+
+
+@pytest.mark.parametrize("file_path", ["/etc/x.png", "../x.png", "images/../../x.png", 7])
+def test_transforms_file_path_outside_the_source_is_refused(file_path, make_capture, tmp_path, capsys):
+    cap = make_capture(aerial_world(seed=0), fmt="nerfstudio")
+    meta = json.loads((cap.path / "transforms.json").read_text())
+    meta["frames"][5]["file_path"] = file_path
+    (cap.path / "transforms.json").write_text(json.dumps(meta))
+    assert_one_line_error(*run_cli(cap.path, tmp_path / "out", capsys=capsys), "transforms.json: frames[5]",
+                          f"file_path {file_path!r} must be a relative path inside")
+
+
+def test_transforms_ply_outside_the_source_is_refused(make_capture, tmp_path, capsys):
+    cap = make_capture(aerial_world(seed=0), fmt="nerfstudio")
+    meta = json.loads((cap.path / "transforms.json").read_text())
+    meta["ply_file_path"] = str(cap.path / "sparse_pc.ply")  # absolute, even though it is inside
+    (cap.path / "transforms.json").write_text(json.dumps(meta))
+    assert_one_line_error(*run_cli(cap.path, tmp_path / "out", capsys=capsys), "ply_file_path")
+
+
+@pytest.mark.parametrize("key, value", [("images", "../elsewhere"), ("images", "/tmp"), ("model", "../m")])
+def test_recipe_folders_outside_the_source_are_refused(key, value, make_capture, tmp_path, capsys):
+    cap = make_capture(aerial_world(seed=0))
+    assert_one_line_error(*run_cli(cap.path, tmp_path / "out", "--set", f"{key}={value}", capsys=capsys),
+                          f"{key}: expected a folder inside the source", repr(value))
+
+
+def test_transforms_rotation_rounded_to_six_digits_is_accepted(make_capture, tmp_path):
+    cap = make_capture(aerial_world(seed=0), fmt="nerfstudio")
+    meta = json.loads((cap.path / "transforms.json").read_text())
+    for fr in meta["frames"]:
+        fr["transform_matrix"] = np.round(fr["transform_matrix"], 6).tolist()
+    (cap.path / "transforms.json").write_text(json.dumps(meta))
+    assert len(ingest_to(cap.path, tmp_path / "scene").cameras) == 20
+
+
+@pytest.mark.parametrize("T, det", [(np.diag([1.0, -1.0, 1.0]), "-1"), (np.diag([1.0, 1.0, 1.01]), "1.01"),
+                                    (np.array([[1.0, 0.2, 0], [0, 1, 0], [0, 0, 1]]), "1")])
+def test_transforms_mirror_scale_and_shear_are_refused(T, det, make_capture, tmp_path, capsys):
+    cap = make_capture(aerial_world(seed=0), fmt="nerfstudio")
+    meta = json.loads((cap.path / "transforms.json").read_text())
+    M = np.array(meta["frames"][1]["transform_matrix"])
+    M[:3, :3] = M[:3, :3] @ T
+    meta["frames"][1]["transform_matrix"] = M.tolist()
+    (cap.path / "transforms.json").write_text(json.dumps(meta))
+    assert_one_line_error(*run_cli(cap.path, tmp_path / "out", capsys=capsys), "frames[1]", "img_001.png",
+                          f"determinant {det} ")
+
+
+@pytest.mark.parametrize("scale, norm", [(0.0, "0"), (3.0, "3")])
+def test_colmap_quaternion_must_be_a_unit_one(scale, norm, make_capture, tmp_path, capsys):
+    """pycolmap does not normalize what it reads: a zero quaternion would read as the identity."""
+    cap = make_capture(aerial_world(seed=0))
+    f = cap.path / "sparse" / "frames.bin"
+    b = bytearray(f.read_bytes())
+    q = struct.unpack_from("<4d", b, 16)  # first frame: count (8), frame id, rig id, then w x y z
+    struct.pack_into("<4d", b, 16, *(scale * v for v in q))
+    f.write_bytes(b)
+    assert_one_line_error(*run_cli(cap.path, tmp_path / "out", capsys=capsys), "frames.bin", "img_000.png",
+                          f"quaternion of norm {norm};")
+
+
+def _patch(path: Path, offset: int, fmt: str, *values) -> None:
+    b = bytearray(path.read_bytes())
+    struct.pack_into(fmt, b, offset, *values)
+    path.write_bytes(b)
+
+
+@pytest.mark.parametrize("damage, says", [
+    ("track past the end", "points3D.bin: point 1 of 1840 runs past the end of the file"),
+    ("trailing bytes", "images.bin: 2 bytes follow its 20 images; expected none"),
+    ("unknown camera model", "cameras.bin: camera 1 of 2: unknown camera model id 99"),
+    ("short file", "rigs.bin: 3 bytes, expected at least the 8-byte count of rigs"),
+    ("name without end", "images.bin: image 20 of 20: its name has no terminating NUL"),
+    ("dangling image id", "IndexError: unordered_map::at; an id one file refers to is missing"),
+])
+def test_colmap_binary_structure_is_checked_before_pycolmap(damage, says, make_capture, tmp_path, capsys):
+    cap = make_capture(aerial_world(seed=0))
+    sparse = cap.path / "sparse"
+    if damage == "track past the end":
+        _patch(sparse / "points3D.bin", 8 + 43, "<Q", 1 << 40)
+    elif damage == "trailing bytes":
+        (sparse / "images.bin").write_bytes((sparse / "images.bin").read_bytes() + b"\0\0")
+    elif damage == "unknown camera model":
+        _patch(sparse / "cameras.bin", 8 + 4, "<i", 99)
+    elif damage == "short file":
+        (sparse / "rigs.bin").write_bytes(b"\0\0\0")
+    elif damage == "name without end":  # the last image: its name runs to the end of the file
+        data = (sparse / "images.bin").read_bytes()
+        (sparse / "images.bin").write_bytes(data[:data.rindex(b"img_019.png") + 11])
+    else:
+        _patch(sparse / "images.bin", 8, "<I", 999)  # structurally fine, but no frame holds image 999
+    rc, err = run_cli(cap.path, tmp_path / "out", capsys=capsys)
+    assert_one_line_error(rc, err, f"{sparse}: cannot read the COLMAP model", says)
+
+
+def test_colmap_binary_walk_knows_every_camera_model(tmp_path):
+    import pycolmap  # after OpenImageIO (imported by conftest)
+
+    rec = pycolmap.Reconstruction()
+    models = [m for m in pycolmap.CameraModelId.__members__.values() if int(m) >= 0]
+    for k, m in enumerate(models):
+        rec.add_camera_with_trivial_rig(pycolmap.Camera.create_from_model_id(k + 1, m, 10.0, 8, 6))
+    rec.write_binary(str(tmp_path))
+    for name, what, smallest, end in ingest._COLMAP_BINARY:
+        assert ingest._walk_binary(tmp_path / name, what, smallest, end) is None, name

@@ -7,10 +7,14 @@ Reads
       y and z axes) with its ``ply_file_path`` point cloud;
     * optionally ``depth/<stem>.npy`` (z-depth in source units) and ``synth.json`` (eval names).
 
-Validates every image (present, readable to the last byte, size equal to the intrinsics, finite
-pixels), every pose (finite), the model (at least ``min_images`` registered images, cameras not all on
-one line, at least ``min_points`` sparse points) before anything is written, and writes the scene
-artifact of docs/architecture.md into a staging folder that becomes ``out`` only at the end.
+Validates every file name (relative, inside the source folder with links followed: a file outside
+it is not part of the dataset's hash), a binary model's structure (every count fits the file's size,
+so pycolmap never allocates for a count the file cannot hold), every image (present, size from the
+header equal to the intrinsics before any pixel is decoded, then readable to the last byte, finite
+pixels), every pose (finite, a rotation: unit quaternion, orthonormal with determinant +1), the model
+(at least ``min_images`` registered images, cameras not all on one line, at least ``min_points``
+sparse points) before anything is written, and writes the scene artifact of docs/architecture.md
+into a staging folder that becomes ``out`` only at the end.
 
 Normalization (``world = s * R @ (source - c0)``, kept as the float64 4x4 ``world_from_source``):
 
@@ -59,12 +63,16 @@ sources at 1e6 (UTM) lose nothing beyond float64 rounding of the input itself.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
 import hashlib
 import math
+import mmap
 import os
 import shutil
+import struct
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any, Literal
 
 import numpy as np
@@ -81,6 +89,7 @@ SCENE_FORMAT = "cityweb.scene/1"
 
 _PINHOLE_LIKE = {"SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV"}
 _GL_TO_CV = np.diag([1.0, -1.0, -1.0])  # camera axes: OpenGL (x right, y up, z back) -> OpenCV
+_ROTATION_TOL = 1e-3  # |det - 1| and |R^T R - I|: exports rounded to 6 digits are off by ~1e-6
 
 
 @dataclass(frozen=True)
@@ -335,6 +344,115 @@ def _one_line(e: Any) -> str:
     return " ".join(str(e).split())
 
 
+def _relative_inside(root: Path, rel: str) -> Path | None:
+    """``root / rel`` if ``rel`` is a relative path without ``..`` that stays inside ``root`` with
+    symlinks followed, else None: a file outside the dataset folder is not part of its hash."""
+    pure = PurePosixPath(rel)
+    if not rel or pure.is_absolute() or ".." in pure.parts:
+        return None
+    path = root / rel
+    return path if path.resolve().is_relative_to(root.resolve()) else None
+
+
+def _rotation_problem(R: np.ndarray) -> str | None:
+    """Why ``R`` is not a rotation (orthonormal, determinant +1, within ``_ROTATION_TOL``), or None:
+    a scaled, sheared, singular or mirrored pose would be written into the scene and train."""
+    det = float(np.linalg.det(R))
+    off = float(np.abs(R.T @ R - np.eye(3)).max())
+    if abs(det - 1.0) <= _ROTATION_TOL and off <= _ROTATION_TOL:
+        return None
+    return (f"a rotation with determinant {det:.6g} (max |R^T R - I| {off:.3g}); expected an orthonormal "
+            "rotation with determinant +1")
+
+
+_U32, _I32, _U64 = struct.Struct("<I"), struct.Struct("<i"), struct.Struct("<Q")
+
+
+class _Corrupt(Exception):
+    """A COLMAP binary record that cannot be what the format says (found by ``_walk_binary``)."""
+
+
+@functools.cache
+def _num_params(model_id: int) -> int:
+    """Parameter count of a COLMAP camera model id (pycolmap's table, so new models are known)."""
+    if model_id >= 0:  # -1 is pycolmap's INVALID
+        with contextlib.suppress(ValueError, TypeError, RuntimeError):
+            model = pycolmap.CameraModelId(model_id)
+            return len(pycolmap.Camera.create_from_model_id(0, model, 1.0, 1, 1).params)
+    raise _Corrupt(f"unknown camera model id {model_id}")
+
+
+def _rig_end(b, o: int) -> int:
+    n = _U32.unpack_from(b, o + 4)[0]
+    o += 8 + (8 if n else 0)
+    for _ in range(max(n - 1, 0)):  # sensor id, has_pose, [pose]; ends at the file's end at most
+        o += 9 + (56 if b[o + 8] else 0)
+    return o
+
+
+def _camera_end(b, o: int) -> int:
+    return o + 24 + 8 * _num_params(_I32.unpack_from(b, o + 4)[0])
+
+
+def _frame_end(b, o: int) -> int:
+    return o + 68 + 16 * _U32.unpack_from(b, o + 64)[0]
+
+
+def _image_end(b, o: int) -> int:
+    nul = b.find(b"\0", o + 64)
+    if nul < 0:
+        raise _Corrupt("its name has no terminating NUL")
+    return nul + 9 + 24 * _U64.unpack_from(b, nul + 1)[0]
+
+
+def _point_end(b, o: int) -> int:
+    return o + 51 + 8 * _U64.unpack_from(b, o + 43)[0]
+
+
+# file, record name, fewest bytes a record takes, where a record starting at an offset ends
+_COLMAP_BINARY = (("rigs.bin", "rig", 8, _rig_end), ("cameras.bin", "camera", 24, _camera_end),
+                  ("frames.bin", "frame", 68, _frame_end), ("images.bin", "image", 73, _image_end),
+                  ("points3D.bin", "point", 51, _point_end))
+
+
+def _walk_binary(path: Path, what: str, smallest: int, end) -> str | None:
+    """What is wrong with the structure of one COLMAP binary file, or None: its count must fit
+    the file at ``smallest`` bytes a record, and its records must end exactly at the file's end."""
+    size = path.stat().st_size
+    if size < 8:
+        return f"{size} bytes, expected at least the 8-byte count of {what}s"
+    with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as b:
+        count = _U64.unpack_from(b, 0)[0]
+        if count > (size - 8) // smallest:
+            return (f"claims {count} {what}s, at least {count * smallest} bytes, but {size - 8} bytes "
+                    "follow the count")
+        o = 8
+        for i in range(count):
+            try:
+                o = end(b, o)
+            except (struct.error, IndexError):
+                o = size + 1
+            except _Corrupt as e:
+                return f"{what} {i + 1} of {count}: {e}"
+            if o > size:
+                return f"{what} {i + 1} of {count} runs past the end of the file ({size} bytes)"
+    if o != size:
+        return f"{size - o} bytes follow its {count} {what}s; expected none"
+    return None
+
+
+def _check_colmap_binary(model_dir: Path) -> None:
+    """Refuse a binary model whose structure is broken before pycolmap reads it: pycolmap trusts
+    every count (a points3D.bin claiming 2^62 points allocates until memory runs out; random bytes
+    end in 'unordered_map::at'). Each record costs a struct read or two, nothing is parsed."""
+    for name, what, smallest, end in _COLMAP_BINARY:
+        path = model_dir / name
+        if path.is_file():
+            problem = _walk_binary(path, what, smallest, end)
+            if problem:
+                raise BadInput(f"{model_dir}: cannot read the COLMAP model ({name}: {problem})")
+
+
 def _find_colmap(source: Path, model: str) -> Path | None:
     if model:
         p = source / model
@@ -363,16 +481,24 @@ def _scan_text_nonfinite(model_dir: Path) -> str | None:
 
 
 def _read_colmap(source: Path, model_dir: Path, recipe: Recipe) -> _Raw:
+    ext = "bin" if (model_dir / "images.bin").is_file() else "txt"
+    if ext == "bin":
+        _check_colmap_binary(model_dir)
     try:
         rec = pycolmap.Reconstruction(str(model_dir))
-    except (ValueError, RuntimeError, OSError) as e:
+    except (ValueError, RuntimeError, OSError, IndexError, MemoryError) as e:
         msg = _scan_text_nonfinite(model_dir)
         if msg:
             raise BadInput(msg) from None
-        raise BadInput(f"{model_dir}: cannot read the COLMAP model ({_one_line(e)})") from None
-    ext = "bin" if (model_dir / "images.bin").is_file() else "txt"
+        why = _one_line(e) or "no message"
+        if isinstance(e, IndexError):  # pycolmap's 'unordered_map::at'
+            why += "; an id one file refers to is missing from another"
+        raise BadInput(f"{model_dir}: cannot read the COLMAP model ({type(e).__name__}: {why})") from None
     images_file, cameras_file = str(model_dir / f"images.{ext}"), str(model_dir / f"cameras.{ext}")
     points_file = str(model_dir / f"points3D.{ext}")
+    frames = model_dir / f"frames.{ext}"
+    pose_file = str(frames) if frames.is_file() else images_file  # where COLMAP >= 3.12 keeps poses
+    img_root = source / recipe.images
     names, paths, intr, sizes, Rs, Cs = [], [], [], [], [], []
     unreg = 0
     for _, im in sorted(rec.images.items(), key=lambda kv: kv[1].name):
@@ -391,12 +517,21 @@ def _read_colmap(source: Path, model_dir: Path, recipe: Recipe) -> _Raw:
                            f"{extra.tolist()}; expected an undistorted pinhole camera "
                            "(run colmap image_undistorter)")
         K = np.asarray(cam.calibration_matrix(), dtype=np.float64)
-        M = np.asarray(im.cam_from_world().matrix(), dtype=np.float64)
+        pose = im.cam_from_world()
+        M = np.asarray(pose.matrix(), dtype=np.float64)
         if not np.all(np.isfinite(M)):
             raise BadInput(f"{images_file}: image {im.name} has a non-finite pose {M.ravel().tolist()}")
+        q_norm = float(np.linalg.norm(pose.rotation.quat))
+        if abs(q_norm - 1.0) > _ROTATION_TOL:  # pycolmap does not normalize; a zero one reads as identity
+            raise BadInput(f"{pose_file}: image {im.name} has a rotation quaternion of norm {q_norm:.6g}; "
+                           "expected a unit quaternion")
         Rcw, t = M[:, :3], M[:, 3]
+        path = _relative_inside(img_root, im.name)
+        if path is None:
+            raise BadInput(f"{images_file}: image name {im.name!r} must be a relative path inside "
+                           f"{img_root} (no absolute path, '..' or link leading out of it)")
         names.append(im.name)
-        paths.append(source / recipe.images / im.name)
+        paths.append(path)
         intr.append([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
         sizes.append([cam.width, cam.height])
         Rs.append(Rcw.T)
@@ -498,14 +633,20 @@ def _read_nerfstudio(source: Path, recipe: Recipe) -> _Raw:
             T = np.asarray(fr["transform_matrix"], dtype=np.float64)
         except (TypeError, ValueError):
             T = np.full((4, 4), np.nan)
-        p = (source / fr["file_path"])
         name = fr["file_path"]
+        p = _relative_inside(source, name) if isinstance(name, str) else None
+        if p is None:
+            raise BadInput(f"{where}: file_path {name!r} must be a relative path inside {source} "
+                           "(no absolute path, '..' or link leading out of it)")
         try:
             name = p.resolve().relative_to(img_root).as_posix()
         except ValueError:
             pass
         if T.shape not in ((4, 4), (3, 4)) or not np.all(np.isfinite(T)):
             raise BadInput(f"{where}: image {name} has a non-finite or malformed transform_matrix")
+        bad_rotation = _rotation_problem(T[:3, :3])
+        if bad_rotation:
+            raise BadInput(f"{where}: image {name} has {bad_rotation}")
         names.append(name)
         paths.append(p)
         intr.append([vals["fl_x"], vals["fl_y"], vals["cx"], vals["cy"]])
@@ -516,7 +657,10 @@ def _read_nerfstudio(source: Path, recipe: Recipe) -> _Raw:
     ply = meta.get("ply_file_path")
     if ply is None:
         raise BadInput(f"{tpath}: no ply_file_path; sparse points are required")
-    pts, rgb = _read_ply(source / ply)
+    ply_path = _relative_inside(source, ply) if isinstance(ply, str) else None
+    if ply_path is None:
+        raise BadInput(f"{tpath}: ply_file_path {ply!r} must be a relative path inside {source}")
+    pts, rgb = _read_ply(ply_path)
     pick = lambda xs: [xs[k] for k in order]  # noqa: E731
     return _Raw(pick(names), pick(paths), np.array(pick(intr)).reshape(-1, 4),
                 np.array(pick(sizes), dtype=np.int64).reshape(-1, 2), np.array(pick(Rs)).reshape(-1, 3, 3),
@@ -527,6 +671,10 @@ def _read_nerfstudio(source: Path, recipe: Recipe) -> _Raw:
 def _read_source(source: Path, recipe: Recipe) -> _Raw:
     if not source.is_dir():
         raise BadInput(f"{source}: source folder not found")
+    for key in ("images", "model"):
+        rel = getattr(recipe, key)
+        if rel and _relative_inside(source, rel) is None:
+            raise BadInput(f"{key}: expected a folder inside the source {source}, got {rel!r}")
     model_dir = _find_colmap(source, recipe.model) if recipe.format in ("auto", "colmap") else None
     if model_dir is not None:
         return _read_colmap(source, model_dir, recipe)
@@ -543,13 +691,19 @@ def _read_source(source: Path, recipe: Recipe) -> _Raw:
 # validation
 
 
-def _read_pixels(path: Path, float_check: bool = False) -> tuple[np.ndarray, oiio.ImageSpec]:
-    """HxWx3 float32 pixels of an image file; BadInput naming the file if it cannot be read whole."""
+def _open_image(path: Path):
+    """An open ImageInput: the header is read, no pixel decoded. BadInput naming the file if none."""
     if not path.is_file():
         raise BadInput(f"{path}: image not found")
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
         raise BadInput(f"{path}: cannot read image ({_one_line(oiio.geterror()) or 'unknown format'})")
+    return inp
+
+
+def _read_pixels(path: Path) -> tuple[np.ndarray, oiio.ImageSpec]:
+    """HxWx3 float32 pixels of an image file; BadInput naming the file if it cannot be read whole."""
+    inp = _open_image(path)
     try:
         spec = inp.spec()
         px = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
@@ -565,13 +719,24 @@ def _read_pixels(path: Path, float_check: bool = False) -> tuple[np.ndarray, oii
     return px, spec
 
 
-def _validate_image(path: Path, width: int, height: int, where: str) -> str:
-    """Check one image; returns its sha256."""
+def _check_image_header(path: Path, width: int, height: int, where: str) -> None:
+    """Size and channels from the file's header, before any pixel is decoded: a small file can
+    claim a huge image (a 1 MB PNG of 20000x20000 decodes to 10 GB in 40 s)."""
+    inp = _open_image(path)
+    try:
+        spec = inp.spec()
+        w, h, c = spec.width, spec.height, spec.nchannels
+    finally:
+        inp.close()
+    if (w, h) != (width, height):
+        raise BadInput(f"{path}: image is {w}x{h} but {where} expects {width}x{height}")
+    if c not in (1, 2, 3, 4):
+        raise BadInput(f"{path}: {c} channels; expected gray, RGB or RGBA")
+
+
+def _validate_image(path: Path) -> str:
+    """Decode one image whose header passed ``_check_image_header``; returns its sha256."""
     px, spec = _read_pixels(path)
-    if (spec.width, spec.height) != (width, height):
-        raise BadInput(f"{path}: image is {spec.width}x{spec.height} but {where} expects {width}x{height}")
-    if spec.nchannels not in (1, 2, 3, 4):
-        raise BadInput(f"{path}: {spec.nchannels} channels; expected gray, RGB or RGBA")
     if spec.format.basetype in (oiio.HALF, oiio.FLOAT, oiio.DOUBLE) and not np.all(np.isfinite(px)):
         raise BadInput(f"{path}: image has non-finite pixel values")
     h = hashlib.sha256()
@@ -611,10 +776,12 @@ def _validate(raw: _Raw, recipe: Recipe, source: Path) -> tuple[list[str], list[
     if sv[1] <= 1e-4 * sv[0]:
         raise BadInput(f"{raw.model_file}: all {n} camera centres lie on a line; expected cameras "
                        "spread over an area (degenerate reconstruction)")
+    for i in range(n):
+        _check_image_header(raw.image_paths[i], int(raw.sizes[i, 0]), int(raw.sizes[i, 1]),
+                            f"the intrinsics of {raw.names[i]} in {raw.camera_file}")
     shas, depths = [], []
     for i in range(n):
-        shas.append(_validate_image(raw.image_paths[i], int(raw.sizes[i, 0]), int(raw.sizes[i, 1]),
-                                    f"the intrinsics of {raw.names[i]} in {raw.camera_file}"))
+        shas.append(_validate_image(raw.image_paths[i]))
         dp = source / "depth" / Path(raw.names[i]).with_suffix(".npy")
         if dp.is_file():
             try:
