@@ -26,7 +26,7 @@ from typing import Any, Callable
 from orchestrator import monitor
 from orchestrator.hashing import blob_hasher, hash_bytes, hash_struct, stage_key
 from orchestrator.plan import Node, Plan, source_of
-from orchestrator.store import Store, StoreError
+from orchestrator.store import Fenced, Store, StoreError
 from workers.common import BadInput, parse, to_dict
 
 
@@ -41,6 +41,8 @@ class State(str, enum.Enum):
 
 TERMINAL = {State.CACHED, State.DONE, State.FAILED, State.CANCELLED}
 LIVE_POLL_S = 5.0  # how often the driver reads running nodes' live metrics into the run record
+AWAIT_POLL_S = 0.5  # how often a node fenced by a concurrent attempt looks for that one's result
+AWAIT_S = 3600.0    # how long it waits before it claims the node again itself
 
 
 class TransientError(Exception):
@@ -240,6 +242,9 @@ class Driver:
             self._external = dict(prior._external)
             self._checked = set(prior._checked)
         self._blocked: set[str] = set()
+        # nodes a concurrent run or plan took over (their attempt was fenced): name -> deadline
+        # until which the driver waits for that attempt's action instead of running it again
+        self._awaiting: dict[str, float] = {}
 
     def _ready(self) -> list[NodeRun]:
         out = []
@@ -299,9 +304,13 @@ class Driver:
             r.key = node_key(r.node, {k: _keyed(v) for k, v in inputs.items()})
         hit = self.store.get_action(r.key)
         if hit is not None:
+            self._awaiting.pop(r.node.name, None)
             self._finish(r, hit["outputs"], hit.get("metrics", {}), hit.get("wall_s", 0.0),
                          State.CACHED)
             return
+        if self._awaiting.get(r.node.name, 0.0) > time.time():
+            return  # another attempt holds the key: poll its action (run() sleeps meanwhile)
+        self._awaiting.pop(r.node.name, None)
         if r.node.external and r.node.name not in self._checked:
             check = PREFLIGHT.get(r.node.stage)
             try:
@@ -355,13 +364,16 @@ class Driver:
                 self._start(r, inflight)
             if inflight:
                 import ray
-                done, _ = ray.wait(list(inflight), num_returns=1, timeout=LIVE_POLL_S)
+                timeout = AWAIT_POLL_S if self._awaiting else LIVE_POLL_S
+                done, _ = ray.wait(list(inflight), num_returns=1, timeout=timeout)
                 if not done:
                     self._read_live(inflight.values())
                     continue
                 r = inflight.pop(done[0])
                 self._collect(r, lambda: ray.get(done[0]))
                 self._record()
+            elif self._awaiting:
+                time.sleep(AWAIT_POLL_S)
             elif not ready:
                 return self.runs
 
@@ -385,6 +397,13 @@ class Driver:
         except BaseException as e:  # noqa: BLE001 - classified by the policy below
             if isinstance(e, KeyboardInterrupt):
                 raise
+            if isinstance(e, Fenced) or isinstance(getattr(e, "cause", None), Fenced):
+                # A concurrent run (or plan) of the same node claimed it after this attempt did:
+                # that one records the result, this run waits for it (never bad input).
+                r.state = State.PENDING
+                r.error = "waiting for a concurrent attempt of the same node"
+                self._awaiting[r.node.name] = time.time() + AWAIT_S
+                return
             if should_retry(e, r.attempts, r.node.resources.max_retries):
                 r.state = State.PENDING
                 r.error = f"retrying after: {_one_line(e)}"

@@ -67,7 +67,8 @@ from orchestrator.hashing import blob_hasher, canonical_json, hash_bytes, is_dig
 
 __all__ = [
     "Store", "StoreError", "CorruptObject", "MissingObject", "StoreNotShared", "Tree", "TreeEntry",
-    "Roots", "GcReport", "VerifyReport", "StoreCheckpointer", "RUN_STATES",
+    "Roots", "GcReport", "VerifyReport", "StoreCheckpointer", "RUN_STATES", "is_plan_record",
+    "run_config_name",
 ]
 
 log = logging.getLogger(__name__)
@@ -77,6 +78,7 @@ TREE_FORMAT = 1
 _TREE_PREFIX = b'{"cityweb.tree":'
 RUN_STATES = ("running", "succeeded", "failed", "cancelled")
 _NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+_RUN_ID_RE = re.compile(r"(.+)-\d{8}-\d{6}-\d+")  # what ``run`` names a run: <config>-<time>-<pid>
 # file systems mounted over the network (or cluster file systems): a store there is not node-local
 _NETWORK_FS = {
     "nfs", "nfs4", "cifs", "smb3", "smbfs", "lustre", "gpfs", "beegfs", "ceph", "cephfs", "glusterfs",
@@ -187,9 +189,12 @@ class Roots:
     Roots are run records (their nodes' ``key``, ``outputs`` and ``inputs``), plus explicit action
     keys and object digests. Runs still ``running`` are roots so that a live run's checkpoints and
     fresh outputs survive a concurrent gc, unless their driver is known to be gone
-    (``Store.driver_gone``; ``Store.close_interrupted_runs`` closes such runs).
+    (``Store.driver_gone``; ``Store.close_interrupted_runs`` closes such runs). The newest
+    successful run of every config name is always a root, whatever else exists; ``plan`` records
+    (``meta.plan``) are never counted among the last N (they reach only a graph's prefix).
     """
-    keep_last: int = 5           # the newest N runs (by creation time)
+    keep_last: int = 5           # the newest N runs (by creation time), plan records not counted
+    newest_succeeded: bool = True  # the newest succeeded run of each config name
     named: bool = True           # every run that has a name in refs/
     in_progress: bool = True     # runs whose state is "running"
     runs: tuple[str, ...] = ()   # further run ids
@@ -207,6 +212,7 @@ class GcReport:
     deleted_checkpoints: int = 0
     deleted_tmp: int = 0
     deleted_cache: int = 0
+    deleted_live: int = 0        # live-metric folders of runs no longer running
     dry_run: bool = False
 
 
@@ -510,6 +516,61 @@ def _now() -> float:
     return time.time()
 
 
+# (cache folder, digest) pairs this process has content-checked: a cached tree is rehashed on its
+# first use in each process, then trusted (the cache is read-only, but not tamper-proof).
+_CHECKED_CACHE: set[tuple[str, str]] = set()
+
+
+def _cache_problem(tree: Tree, folder: Path) -> str | None:
+    """What differs between a materialized folder and its tree (None: identical content)."""
+    want = dict(tree.files)
+    seen_dirs = set()
+    for dirpath, dirnames, filenames in os.walk(folder):
+        rel_dir = os.path.relpath(dirpath, folder).replace(os.sep, "/")
+        if rel_dir != ".":
+            seen_dirs.add(rel_dir)
+        for name in filenames:
+            rel = name if rel_dir == "." else f"{rel_dir}/{name}"
+            path = os.path.join(dirpath, name)
+            e = want.pop(rel, None)
+            if e is None:
+                return f"extra file {rel}"
+            if os.path.islink(path) or os.path.getsize(path) != e.size:
+                return f"{rel}: size or type changed"
+            h = blob_hasher()
+            with open(path, "rb") as f:
+                while chunk := f.read(CHUNK):
+                    h.update(chunk)
+            if h.hexdigest() != e.digest:
+                return f"{rel}: content changed"
+    if want:
+        return f"missing file {sorted(want)[0]}"
+    missing = set(tree.dirs) - seen_dirs
+    return f"missing folder {sorted(missing)[0]}" if missing else None
+
+
+def _record_checksum(rec: Mapping[str, Any]) -> str:
+    """Digest of an action record's fields (all but ``checksum``): a flipped byte that still parses
+    as JSON (a metric, a size) is caught too."""
+    return hash_bytes(canonical_json({k: v for k, v in rec.items() if k != "checksum"}))
+
+
+def is_plan_record(rec: Mapping[str, Any]) -> bool:
+    """Whether a run record was written by ``plan`` (it reaches only the graph's cheap prefix)."""
+    meta = rec.get("meta") or {}
+    return bool(meta.get("plan")) or str(rec.get("run_id", "")).startswith("plan-")
+
+
+def run_config_name(rec: Mapping[str, Any]) -> str | None:
+    """The config name a run record belongs to: ``meta.name``, else its id without the
+    ``-YYYYmmdd-HHMMSS-pid`` tail that ``run`` gives it (None when neither says)."""
+    meta = rec.get("meta") or {}
+    if isinstance(meta.get("name"), str):
+        return meta["name"]
+    m = _RUN_ID_RE.fullmatch(str(rec.get("run_id", "")))
+    return m.group(1) if m else None
+
+
 def _live_rel(run_id: str, node: str) -> str:
     """A node's live record: node names (``train_block[L0_0_0]``) made file-name safe and unique."""
     safe = re.sub(r"[^A-Za-z0-9._-]", "_", node)[:80]
@@ -701,13 +762,21 @@ class Store:
         self._check(digest)
         if dest is None:
             final = self.cache_dir / "trees" / digest
+            tree = None
             if final.is_dir():
-                try:
-                    os.utime(final)  # in use: gc's grace period for cache folders restarts
-                except OSError:
-                    pass
-                return final
-            tree = self.open_tree(digest)
+                if (str(final), digest) not in _CHECKED_CACHE:
+                    tree = self.open_tree(digest)
+                    problem = _cache_problem(tree, final)
+                    if problem:
+                        self._drop_cache(final, problem)
+                if final.is_dir():
+                    _CHECKED_CACHE.add((str(final), digest))
+                    try:
+                        os.utime(final)  # in use: gc's grace period for cache folders restarts
+                    except OSError:
+                        pass
+                    return final
+            tree = tree or self.open_tree(digest)
             # the temp folder sits beside its final name: renaming a read-only folder within one
             # parent needs no write permission on it
             build = final.parent / f".tmp-{uuid.uuid4().hex}"
@@ -725,6 +794,7 @@ class Store:
             except BaseException:
                 _rmtree(build)
                 raise
+            _CHECKED_CACHE.add((str(final), digest))
             return final
         dest = Path(dest)
         if dest.exists() and (not dest.is_dir() or any(dest.iterdir())):
@@ -742,6 +812,20 @@ class Store:
                     _rmtree(p) if p.is_dir() else p.unlink()
             raise
         return dest
+
+    def _drop_cache(self, folder: Path, why: str) -> None:
+        """Remove a cache folder that no longer matches its tree (it is rebuilt from the objects)."""
+        log.warning("store %s: cache folder %s does not match its tree (%s): rebuilt", self.url,
+                    folder, why)
+        aside = folder.parent / f".bad-{uuid.uuid4().hex}"
+        try:
+            os.rename(folder, aside)
+        except OSError:
+            return  # another process moved it first
+        for dirpath, _, _ in os.walk(aside):
+            os.chmod(dirpath, 0o755)
+        _rmtree(aside)
+        _CHECKED_CACHE.discard((str(folder), folder.name))
 
     def _fill(self, tree: Tree, folder: Path) -> None:
         for d in tree.dirs:
@@ -803,6 +887,7 @@ class Store:
             "outputs_size": len(tree.manifest()), "metrics": dict(metrics or {}), "wall_s": wall_s,
             "host": self._host, "ray_task_id": ray_task_id, "created": _now(),
         }
+        record["checksum"] = _record_checksum(record)
         self._io.write_atomic(self._act(key), _json(record))
         return record
 
@@ -819,6 +904,8 @@ class Store:
             outputs = rec["outputs"]
             if not is_digest(outputs) or rec.get("key") != key:
                 raise ValueError("bad fields")
+            if "checksum" in rec and rec["checksum"] != _record_checksum(rec):
+                raise ValueError("checksum")
         except FileNotFoundError:
             return None
         except (ValueError, KeyError, TypeError, UnicodeDecodeError):
@@ -1014,8 +1101,13 @@ class Store:
 
         runs = self._runs(strict=True)
         root_runs = set(roots.runs)
+        real = [r for r in runs if not is_plan_record(r)]
         if roots.keep_last > 0:
-            root_runs.update(r["run_id"] for r in runs[-roots.keep_last:])
+            root_runs.update(r["run_id"] for r in real[-roots.keep_last:])
+        if roots.newest_succeeded:
+            newest = {run_config_name(r): r["run_id"] for r in real if r.get("state") == "succeeded"}
+            newest.pop(None, None)
+            root_runs.update(newest.values())
         if roots.named:
             root_runs.update(self.names().values())
         if roots.in_progress:
@@ -1098,6 +1190,12 @@ class Store:
                 report.deleted_tmp += 1
                 if not dry_run:
                     io_.remove(rel)
+        running = {r["run_id"] for r in runs if r.get("state") == "running" and not self.driver_gone(r)}
+        for run_id in io_.listdir("live"):
+            if run_id not in running:
+                report.deleted_live += 1
+                if not dry_run:
+                    io_.remove_tree(f"live/{run_id}")
         trees = self.cache_dir / "trees"
         if trees.is_dir():
             for p in trees.iterdir():
@@ -1142,7 +1240,27 @@ class Store:
                 key = rel.rsplit("/", 1)[-1].removesuffix(".json")
                 if is_digest(key) and self.get_action(key) is None:
                     broken.append(key)
+            bad += self._verify_cache()
         return VerifyReport(checked=len(rels), bytes=nbytes, bad=bad, broken_actions=broken)
+
+    def _verify_cache(self) -> list[str]:
+        """Rehash every materialized tree in the cache; remove (and name) those that differ from
+        their tree, or whose tree is gone: ``materialize`` rebuilds them from the objects."""
+        bad = []
+        trees = self.cache_dir / "trees"
+        if not trees.is_dir():
+            return bad
+        for folder in sorted(trees.iterdir()):
+            if folder.name.startswith(".") or not folder.is_dir():
+                continue
+            try:
+                problem = _cache_problem(self.open_tree(folder.name), folder)
+            except (StoreError, ValueError) as e:
+                problem = f"its tree cannot be read ({e})"
+            if problem:
+                self._drop_cache(folder, problem)
+                bad.append(f"cache/trees/{folder.name} ({problem})")
+        return bad
 
 
 # ----------------------------------------------------------------------------------- checkpointer

@@ -632,3 +632,118 @@ def test_unreadable_action_record_is_a_miss(store, tmp_path):
     Path(store._io.abs(store._act(key))).write_text("{garbled")
     assert store.get_action(key) is None
     assert any(p.name.startswith(key) for p in (Path(store._io.root) / "quarantine").iterdir())
+
+
+# ------------------------------------------------------- what gc must never lose (issue D1) and
+# corruption outside objects/ (D2)
+
+def _named_run(store, tmp_path, name: str, n: int, content: bytes, state="succeeded", plan=False):
+    """A run record as ``run`` (or ``plan``) writes it: id ``<name>-<date>-<time>-<pid>``."""
+    run_id = f"{'plan-' if plan else ''}{name}-20261216-{n:06d}-1"
+    folder = make_folder(tmp_path / f"out-{run_id}", {"common.txt": b"shared", "own.bin": content})
+    tree = store.put_tree(folder)
+    key = stage_key("train_block", 1, {"run": run_id}, {})
+    store.put_action(key, tree)
+    meta = {"config": f"{name}.yaml", "name": name, **({"plan": True} if plan else {})}
+    store.begin_run(run_id, meta)
+    store.update_run(run_id, {"node": {"state": "done", "key": key, "outputs": tree}})
+    store.finish_run(run_id, state)
+    return key, tree
+
+
+def _intact(store, key, tree, tmp_path) -> bool:
+    if store.get_action(key) is None:
+        return False
+    store.materialize(tree, tmp_path / f"chk-{uuid.uuid4().hex}")
+    return True
+
+
+def test_plan_records_never_displace_the_newest_succeeded_run(store, tmp_path):
+    good = _named_run(store, tmp_path, "toy", 1, b"the finished scene")
+    for i in range(5):  # each plan records a run (of the graph's prefix only)
+        _named_run(store, tmp_path, "toy", 10 + i, b"prefix %d" % i, plan=True)
+    age_everything(Path(store._io.root), 2 * 3600)
+    report = store.gc(Roots(keep_last=5), grace_s=600)
+    assert good[0] in {store.get_run(r)["nodes"]["node"]["key"] for r in report.root_runs}
+    assert _intact(store, *good, tmp_path)
+    # and failed runs after it do not displace it either, even with keep_last=1
+    for i in range(3):
+        _named_run(store, tmp_path, "toy", 20 + i, b"failed %d" % i, state="failed")
+    age_everything(Path(store._io.root), 2 * 3600)
+    store.gc(Roots(keep_last=1), grace_s=0)
+    assert _intact(store, *good, tmp_path)
+
+
+def test_store_with_a_finished_run_survives_any_sequence_of_plans_failures_and_gc(tmp_path_factory):
+    from hypothesis import given, settings, strategies as st
+
+    steps = st.lists(st.tuples(st.sampled_from(["plan", "failed", "other", "gc", "age"]),
+                               st.integers(0, 6)), max_size=12)
+
+    @settings(max_examples=25, deadline=None)
+    @given(steps)
+    def check(seq):
+        tmp = tmp_path_factory.mktemp("seq")
+        store = Store(tmp / "store")
+        good = _named_run(store, tmp, "toy", 1, b"finished")
+        for n, (op, k) in enumerate(seq, start=2):
+            if op == "plan":
+                _named_run(store, tmp, "toy", n, b"plan %d" % n, plan=True)
+            elif op in ("failed", "other"):
+                name, state = ("toy", "failed") if op == "failed" else ("town", "succeeded")
+                _named_run(store, tmp, name, n, b"%s %d" % (op.encode(), n), state=state)
+            elif op == "age":
+                age_everything(Path(store._io.root), 10 * 24 * 3600)
+            else:
+                store.gc(Roots(keep_last=k, named=bool(k % 2)), grace_s=float(k))
+        assert _intact(store, *good, tmp)
+
+    check()
+
+
+def test_a_byte_flipped_in_a_cache_folder_is_found_and_rebuilt(tmp_path):
+    store = Store(tmp_path / "store")
+    tree = store.put_tree(make_folder(tmp_path / "scene", {"manifest.json": b'{"levels": 2}',
+                                                           "a/b.bin": b"x" * 100}))
+    folder = store.materialize(tree)
+    target = folder / "manifest.json"
+    os.chmod(folder, 0o755)
+    os.chmod(target, 0o644)
+    target.write_bytes(b'{"levels": 3}')  # same size, other content
+    assert not store.verify().ok  # verify covers cache/ ...
+    again = Store(tmp_path / "store").materialize(tree)  # ... and rebuilds it on next use
+    assert (again / "manifest.json").read_bytes() == b'{"levels": 2}'
+    assert store.verify().ok
+
+
+@pytest.mark.parametrize("change", ["edit", "extra", "remove"])
+def test_materialize_checks_a_cache_folder_on_first_use_in_a_process(tmp_path, change):
+    store = Store(tmp_path / "store")
+    tree = store.put_tree(make_folder(tmp_path / "scene", {"manifest.json": b'{"ok": true}'}))
+    folder = store.materialize(tree)
+    os.chmod(folder, 0o755)
+    os.chmod(folder / "manifest.json", 0o644)
+    if change == "edit":
+        (folder / "manifest.json").write_bytes(b'{"ok": fals}')
+    elif change == "extra":
+        (folder / "evil.js").write_bytes(b"alert(1)")
+    else:
+        (folder / "manifest.json").unlink()
+    fresh = subprocess.run(
+        [sys.executable, "-c", "import sys; from orchestrator.store import Store; "
+         "p = Store(sys.argv[1]).materialize(sys.argv[2]); "
+         "print(sorted(x.name for x in p.iterdir()), (p / 'manifest.json').read_text())",
+         str(tmp_path / "store"), tree], capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert fresh.returncode == 0, fresh.stderr
+    assert fresh.stdout.strip() == "['manifest.json'] {\"ok\": true}"
+
+
+def test_a_byte_flipped_in_an_action_record_is_a_miss_and_verify_reports_it(store, tmp_path):
+    key, tree = _named_run(store, tmp_path, "toy", 1, b"out")
+    rel = Path(store._io.abs(store._act(key)))
+    text = rel.read_text()
+    os.chmod(rel, 0o644)
+    rel.write_text(text.replace('"wall_s": null', '"wall_s": 7'))  # still valid JSON
+    assert '"wall_s": 7' in rel.read_text()
+    assert not store.verify().ok
+    assert store.get_action(key) is None
