@@ -971,6 +971,12 @@ class Store:
         self._io.write_atomic(f"runs/{run_id}.json", _json(rec))
         return rec
 
+    def delete_run(self, run_id: str) -> None:
+        """Remove a run record (and its live metrics): what it referenced is then kept only by
+        other roots or gc's grace period."""
+        self._io.remove(f"runs/{self._name(run_id, 'run id')}.json")
+        self.drop_live(run_id)
+
     def finish_run(self, run_id: str, state: str) -> dict:
         """Close a run as ``succeeded``, ``failed`` or ``cancelled`` (it stops pinning gc roots
         as "in progress"; it may still be a root as named or among the last N)."""
