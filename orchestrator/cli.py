@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import errno
 import json
 import os
 import sys
@@ -94,7 +95,7 @@ def cmd_run(args) -> int:
     for old in store.close_interrupted_runs():
         print(f"closed run {old}: its driver is gone (interrupted); a rerun resumes its checkpoints")
     run_id = f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
-    store.begin_run(run_id, {"config": str(Path(args.config).resolve())})
+    store.begin_run(run_id, {"config": str(Path(args.config).resolve()), "name": cfg.name})
     t0 = time.time()
     # A rerun whose every node is in the store needs no Ray at all: resolve the cache first. This
     # pass also checks a user's dataset (before any of it is stored), so bad input fails here.
@@ -156,15 +157,30 @@ def cmd_plan(args) -> int:
         print()
         print(costmodel.report(costmodel.predict(cfg, plan=plan, base=base)))
         return 0
+    created = "://" not in cfg.store.url and not (base / cfg.store.url).exists()
     store = _store(cfg, base)
+    # The record pins the prefix against a concurrent gc while it is computed. A plan is not a
+    # run: the record goes when the plan ends (the prefix's actions stay cached), and a plan that
+    # fails on bad input leaves the store as it found it, like run.
     run_id = f"plan-{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
-    store.begin_run(run_id, {"config": str(Path(args.config).resolve()), "plan": True})
+    store.begin_run(run_id, {"config": str(Path(args.config).resolve()), "plan": True,
+                             "name": cfg.name})
     plan = planmod.build(cfg, base)
-    runs = Driver(plan, store, lambda node, folder: [], run_id, use_ray=False).run()
-    store.finish_run(run_id, "failed" if any(r.state.value == "failed" for r in runs.values()) else "succeeded")
+    driver = Driver(plan, store, lambda node, folder: [], run_id, use_ray=False)
+    try:
+        runs = driver.run()
+    except BaseException:
+        store.delete_run(run_id)
+        raise
     failed = [r for r in runs.values() if r.state.value == "failed"]
+    bad = [r for r in failed if r.bad_input]
+    if bad:
+        _rollback(store, run_id, driver, created)
+        raise BadInput(f"{bad[0].node.name}: {bad[0].error.splitlines()[0]}")
+    store.delete_run(run_id)
     if failed:
-        raise BadInput(f"{failed[0].node.name}: {failed[0].error.splitlines()[0]}")
+        print(f"error: {failed[0].node.name}: {failed[0].error.splitlines()[0]}", file=sys.stderr)
+        return 1
     folder = store.materialize(runs["partition"].digest)
     planmod.expand(cfg, plan, plan.node("partition"), lambda: folder)
     part = partition.Partition.load(folder)
@@ -181,6 +197,7 @@ def cmd_plan(args) -> int:
 def cmd_status(args) -> int:
     from orchestrator import config
 
+    _at_least("--last", args.last, 1)
     cfg, base = config.load(args.config)
     store = _store(cfg, base)
     runs = store.list_runs()
@@ -233,6 +250,8 @@ def cmd_gc(args) -> int:
 def cmd_verify(args) -> int:
     from orchestrator import config
 
+    if args.sample is not None:
+        _at_least("--sample", args.sample, 1)
     cfg, base = config.load(args.config)
     store = _store(cfg, base)
     report = store.verify(sample=args.sample)
@@ -241,6 +260,36 @@ def cmd_verify(args) -> int:
     for d in report.bad + (report.broken_actions or []):
         print(f"  {d}")
     return 0 if report.ok else 1
+
+
+def _at_least(flag: str, value: int, low: int) -> None:
+    """A count flag checked before the config or the store is touched."""
+    if value < low:
+        raise BadInput(f"{flag}: expected an integer >= {low}, got {value}")
+
+
+#: errnos that mean the path given is wrong (bad input, exit 2) rather than the machine (exit 1)
+_PATH_ERRNOS = frozenset({errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOTDIR, errno.EISDIR})
+
+
+def _os_error(args, e: OSError) -> tuple[str, int]:
+    """A full disk, a read-only or unreachable store as one line naming the file (or, when the
+    error has none, the config's store) and the exit code."""
+    where = e.filename
+    if where is None and getattr(args, "config", None):
+        where = _store_named_by(args.config)
+    return (f"{where}: " if where else "") + (e.strerror or str(e)), 2 if e.errno in _PATH_ERRNOS else 1
+
+
+def _store_named_by(path: str) -> str | None:
+    """The store a config names (for an error that names no file), or None if it cannot be read."""
+    from orchestrator import config
+
+    try:
+        cfg, base = config.load(path)
+    except BadInput:
+        return None
+    return f"store {config.store_location(cfg, base)}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -280,8 +329,17 @@ def main(argv: list[str] | None = None) -> int:
     v.set_defaults(fn=cmd_verify)
     serve.add_parser(sub)
     args = p.parse_args(argv)
+    from orchestrator.store import StoreError
+
     try:
         return args.fn(args)
     except BadInput as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:
+        line, rc = _os_error(args, e)
+        print(f"error: {line}", file=sys.stderr)
+        return rc
+    except StoreError as e:
+        print(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
+        return 1

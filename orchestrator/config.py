@@ -7,14 +7,21 @@ Stage recipes are the workers' own ``Recipe`` dataclasses, so a key means the sa
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-import yaml
-
 from workers import bake, ingest, lod_distill, package, partition, refine, synth, train_block, viewer_check
-from workers.common import BadInput, doc, parse
+from workers.common import BadInput, doc, need, parse, read_yaml, short_repr
+
+#: A run name becomes part of run ids (store file names) and of the ``scenes/<name>`` folder.
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+
+#: Most level-0 blocks a run may have: ``plan`` expands and schedules 100,000 blocks (about 270,000
+#: graph nodes with their coarse levels and bakes) in about half a minute on one core; ten times
+#: that takes minutes and gigabytes before the first task (workers.partition allows 1024 x 1024).
+MAX_BLOCKS = 100_000
 
 
 @dataclass(frozen=True)
@@ -29,7 +36,7 @@ class Source:
 
     def validate(self):
         if self.kind != "synth" and not self.path:
-            raise BadInput(f"path: required when kind is {self.kind!r}")
+            raise BadInput(f"path: required when kind is {short_repr(self.kind)}")
 
 
 @dataclass(frozen=True)
@@ -42,8 +49,9 @@ class Resources:
     max_retries: int = doc("retries after a worker or node dies (resumes from the last checkpoint)", 2)
 
     def validate(self):
-        if self.num_cpus <= 0 or self.num_gpus < 0 or self.memory_gb < 0 or self.max_retries < 0:
-            raise BadInput(f"expected positive resources, got {self}")
+        need(self, self.num_cpus > 0, "num_cpus", "a positive number")
+        for key in ("num_gpus", "memory_gb", "max_retries"):
+            need(self, getattr(self, key) >= 0, key, "at least 0")
 
 
 @dataclass(frozen=True)
@@ -72,6 +80,10 @@ class StoreConfig:
                        "clusters for local paths)", False)
     keep_runs: int = doc("gc keeps the artifacts of the last N runs", 5)
 
+    def validate(self):
+        need(self, bool(self.url.strip()), "url", "a local path or an fsspec URL")
+        need(self, self.keep_runs >= 0, "keep_runs", "at least 0")
+
 
 @dataclass(frozen=True)
 class RayConfig:
@@ -82,6 +94,10 @@ class RayConfig:
     num_cpus: int | None = doc("CPUs of the embedded Ray (local mode; default: all)", None)
     num_gpus: int | None = doc("GPUs of the embedded Ray (local mode; default: detected)", None)
     dashboard: bool = doc("start the dashboard with the embedded Ray (bound to 127.0.0.1)", True)
+
+    def validate(self):
+        need(self, self.num_cpus is None or self.num_cpus >= 1, "num_cpus", "at least 1 (or unset: all)")
+        need(self, self.num_gpus is None or self.num_gpus >= 0, "num_gpus", "at least 0 (or unset: detected)")
 
 
 @dataclass(frozen=True)
@@ -112,6 +128,13 @@ class Config:
     resources: StageResources = doc("resources per stage", default_factory=StageResources)
 
     def validate(self):
+        need(self, NAME.fullmatch(self.name) is not None, "name",
+             "letters, digits, '.', '_' or '-', starting with a letter or digit, at most 64 (it names "
+             "run records and the scenes/ folder)")
+        grid = self.partition.grid
+        if grid is not None and grid[0] * grid[1] > MAX_BLOCKS:
+            raise BadInput(f"partition.grid: expected at most {MAX_BLOCKS} blocks (what plan and run "
+                           f"schedule in about half a minute), got {list(grid)}: {grid[0] * grid[1]} blocks")
         if self.browser_check == "on":  # refused with the config, before a store or Ray is touched
             ok, why = viewer_check.available()
             if not ok:
@@ -121,21 +144,48 @@ class Config:
 def load(path: str | Path) -> tuple[Config, Path]:
     """Read a config file; returns the config and the folder relative paths are resolved from."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise BadInput(f"{path}: cannot read config ({e.strerror})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        where = getattr(e, "problem_mark", None)
-        at = f" at line {where.line + 1}" if where else ""
-        raise BadInput(f"{path}: not valid YAML{at}") from None
-    if data is None:
-        data = {}
+    data = read_yaml(path, "config")
+    if data is None:  # an empty file would run the demo city into a new store
+        raise BadInput(f"{path}: empty config (expected a mapping of sections: name, source, store, ...)")
     if not isinstance(data, dict):
         raise BadInput(f"{path}: expected a mapping at the top level")
     try:
-        return parse(Config, data), path.resolve().parent
+        cfg = parse(Config, data)
+        _check_store(store_location(cfg, path.resolve().parent))
     except BadInput as e:
         raise BadInput(f"{path}: {e}") from None
+    return cfg, path.resolve().parent
+
+
+def store_location(cfg: Config, base: Path) -> str:
+    """The store as the CLI opens it: a local path resolved against the config's folder, or the URL."""
+    url = cfg.store.url
+    return url if "://" in url else str((base / url).resolve())
+
+
+def _check_store(url: str) -> None:
+    """Refuse, before anything is opened, a store that cannot be one: a local path through a file,
+    an fsspec protocol that does not exist or whose package is not installed."""
+    if url.startswith("file://") or "://" not in url:
+        _check_store_folder(Path(url.removeprefix("file://")))
+        return
+    import fsspec
+
+    proto = url.split("://", 1)[0]
+    try:
+        fsspec.get_filesystem_class(proto)
+    except ValueError:
+        raise BadInput(f"store.url: unknown protocol {short_repr(proto)} in {short_repr(url)} (expected a "
+                       "local path, file://, or an fsspec protocol such as s3://, gs://, memory://)") from None
+    except ImportError as e:
+        raise BadInput(f"store.url: protocol {short_repr(proto)} needs a package that is not installed "
+                       f"({str(e).splitlines()[0][:80]})") from None
+
+
+def _check_store_folder(root: Path) -> None:
+    """The store folder, or the nearest existing folder above it, must be a folder."""
+    for p in (root, *root.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise BadInput(f"store.url: {p} is a file, expected a folder for the store")
+            return

@@ -475,7 +475,9 @@ def predict(cfg, blocks: list[BlockLoad] | None = None, capture: Capture | None 
     warnings: list[str] = []
     tasks: list[Task] = []
     notes_by_stage: dict[str, str] = {}
-    train = {b.id: train_cost(cfg.train, res.train_block, b.n_rays, n_eval_views, w, h) for b in l0}
+    memo: dict[tuple, dict[str, float]] = {}
+    train = {b.id: _memo(memo, ("train", b.n_rays), train_cost, cfg.train, res.train_block, b.n_rays,
+                         n_eval_views, w, h) for b in l0}
     big = max(train.values(), key=lambda c: c["seconds"])
 
     for node in plan.nodes:
@@ -509,7 +511,7 @@ def predict(cfg, blocks: list[BlockLoad] | None = None, capture: Capture | None 
                 f"{_hours(big['ckpt_s'])}, setup {_hours(big['setup_s'])}")
         elif st == "lod_distill":
             b = by_id[node.block]
-            c = distill_cost(cfg, rs, b, len(b.children))
+            c = _memo(memo, (st, rs, b.n_rays, len(b.children)), distill_cost, cfg, rs, b, len(b.children))
             secs, host, dev = c["seconds"], c["host_bytes"], c["device_bytes"]
             prev = notes_by_stage.get(st, (0.0, ""))
             if c["rays_host"] >= prev[0]:
@@ -524,7 +526,7 @@ def predict(cfg, blocks: list[BlockLoad] | None = None, capture: Capture | None 
                                   f"state), {c['rays_host'] / GB:.0f} GB of rays on the host; "
                                   f"{c['blocks_per_ray']:.1f} blocks per ray")
         elif st == "bake":
-            c = bake_cost(cfg, rs, by_id[node.block])
+            c = _memo(memo, (st, rs), bake_cost, cfg, rs, by_id[node.block])
             secs, host, dev = c["seconds"], c["host_bytes"], c["device_bytes"]
             notes_by_stage[st] = f"{c['points'] / 1e6:.1f}M field points ({c['macroblock_fraction']:.3f} of " \
                                  "the macroblocks occupied), forward only"
@@ -571,6 +573,14 @@ def predict(cfg, blocks: list[BlockLoad] | None = None, capture: Capture | None 
     return Prediction(stages, tasks, device, notes, warnings, consts)
 
 
+def _memo(memo: dict, key: tuple, fn, *args) -> dict[str, float]:
+    """``fn(*args)`` once per ``key``: a grid's blocks share a few distinct costs, and ``plan``
+    predicts grids of a hundred thousand blocks."""
+    if key not in memo:
+        memo[key] = fn(*args)
+    return memo[key]
+
+
 def _note(n) -> str:
     return n[1] if isinstance(n, tuple) else n
 
@@ -586,78 +596,87 @@ def makespan(tasks: Iterable[Task], n_gpus: int, *, trace: list | None = None) -
 
     A task holds ``ceil(gpus)`` GPUs (at most ``n_gpus``) for ``seconds``; ``gpus == 0`` tasks run on
     CPUs, which are never short. Whenever GPUs are free, the ready task with the longest path from it
-    to the end (HLFET priority, durations included) starts; a task that does not fit waits while
-    smaller ones behind it may start. ``trace`` collects (start, end, name, gpus).
+    to the end (HLFET priority, durations included; ties by name) starts; a task that does not fit
+    waits while smaller ones behind it may start. ``trace`` collects (start, end, name, gpus).
     """
-    tasks = list(tasks)
-    if n_gpus < 1:
-        raise ValueError("n_gpus must be >= 1")
-    by = {t.name: t for t in tasks}
-    for t in tasks:
-        for d in t.deps:
-            if d not in by:
-                raise ValueError(f"task {t.name}: unknown dependency {d}")
-    succ: dict[str, list[str]] = {t.name: [] for t in tasks}
-    for t in tasks:
-        for d in t.deps:
-            succ[d].append(t.name)
+    return _Graph(tasks).schedule(n_gpus, trace)
 
-    def need(t: Task) -> int:
-        return 0 if t.gpus <= 0 else int(math.ceil(min(t.gpus, n_gpus)))
 
-    order = _topo(tasks, by)
-    bottom: dict[str, float] = {}
-    for name in reversed(order):
-        bottom[name] = by[name].seconds + max((bottom[s] for s in succ[name]), default=0.0)
-    waiting = {t.name: len(t.deps) for t in tasks}
-    ready: list[tuple[float, str]] = [(-bottom[t.name], t.name) for t in tasks if not t.deps]
-    heapq.heapify(ready)
-    running: list[tuple[float, str, int]] = []  # (end, name, gpus)
-    free, now, done = n_gpus, 0.0, 0
-    while done < len(tasks):
-        blocked = []
-        while ready:
-            prio, name = heapq.heappop(ready)
-            k = need(by[name])
-            if k <= free:
-                free -= k
-                heapq.heappush(running, (now + by[name].seconds, name, k))
+class _Graph:
+    """A task DAG prepared once (indices in name order, successors, HLFET priorities) so that it
+    can be scheduled on several GPU counts; a schedule is O(n log n), which ``plan`` needs for
+    grids of a hundred thousand blocks."""
+
+    def __init__(self, tasks: Iterable[Task]):
+        self.tasks = sorted(tasks, key=lambda t: t.name)  # index order = name order: heap ties
+        index = {t.name: i for i, t in enumerate(self.tasks)}
+        self.succ: list[list[int]] = [[] for _ in self.tasks]
+        for i, t in enumerate(self.tasks):
+            for d in t.deps:
+                if d not in index:
+                    raise ValueError(f"task {t.name}: unknown dependency {d}")
+                self.succ[index[d]].append(i)
+        self.n_deps = [len(t.deps) for t in self.tasks]
+        self.bottom = self._bottom_levels()
+
+    def _bottom_levels(self) -> list[float]:
+        """Each task's longest path to the end, its own duration included (Kahn's order)."""
+        waiting = list(self.n_deps)
+        order = [i for i, n in enumerate(waiting) if n == 0]
+        for i in order:
+            for s in self.succ[i]:
+                waiting[s] -= 1
+                if waiting[s] == 0:
+                    order.append(s)
+        if len(order) < len(self.tasks):
+            stuck = next(t.name for t, n in zip(self.tasks, waiting) if n > 0)
+            raise ValueError(f"dependency cycle through {stuck}")
+        bottom = [0.0] * len(self.tasks)
+        for i in reversed(order):
+            bottom[i] = self.tasks[i].seconds + max((bottom[s] for s in self.succ[i]), default=0.0)
+        return bottom
+
+    def schedule(self, n_gpus: int, trace: list | None = None) -> float:
+        """The list schedule on ``n_gpus`` GPUs (see :func:`makespan`). Ready tasks wait in one heap
+        per GPU count, so a start looks at a few heap tops, not at every waiting task."""
+        if n_gpus < 1:
+            raise ValueError("n_gpus must be >= 1")
+        tasks, bottom = self.tasks, self.bottom
+        need = [0 if t.gpus <= 0 else int(math.ceil(min(t.gpus, n_gpus))) for t in tasks]
+        waiting = list(self.n_deps)
+        ready: dict[int, list[tuple[float, int]]] = {}
+        for i, n in enumerate(waiting):
+            if n == 0:
+                ready.setdefault(need[i], []).append((-bottom[i], i))
+        for heap in ready.values():
+            heapq.heapify(heap)
+        running: list[tuple[float, int]] = []  # (end, index)
+        free, now = n_gpus, 0.0
+        for _ in tasks:
+            while (i := _pop_fitting(ready, free)) is not None:
+                free -= need[i]
+                heapq.heappush(running, (now + tasks[i].seconds, i))
                 if trace is not None:
-                    trace.append((now, now + by[name].seconds, name, k))
-            else:
-                blocked.append((prio, name))
-        for item in blocked:
-            heapq.heappush(ready, item)
-        if not running:
-            raise RuntimeError("schedule stuck")
-        end, name, k = heapq.heappop(running)
-        now, free, done = end, free + k, done + 1
-        for s in succ[name]:
-            waiting[s] -= 1
-            if waiting[s] == 0:
-                heapq.heappush(ready, (-bottom[s], s))
-    return now
+                    trace.append((now, now + tasks[i].seconds, tasks[i].name, need[i]))
+            if not running:
+                raise RuntimeError("schedule stuck")
+            now, i = heapq.heappop(running)
+            free += need[i]
+            for s in self.succ[i]:
+                waiting[s] -= 1
+                if waiting[s] == 0:
+                    heapq.heappush(ready.setdefault(need[s], []), (-bottom[s], s))
+        return now
 
 
-def _topo(tasks: list[Task], by: dict[str, Task]) -> list[str]:
-    seen: dict[str, int] = {}
-    out: list[str] = []
-
-    def visit(n: str) -> None:
-        state = seen.get(n, 0)
-        if state == 2:
-            return
-        if state == 1:
-            raise ValueError(f"dependency cycle through {n}")
-        seen[n] = 1
-        for d in by[n].deps:
-            visit(d)
-        seen[n] = 2
-        out.append(n)
-
-    for t in tasks:
-        visit(t.name)
-    return out
+def _pop_fitting(ready: dict[int, list[tuple[float, int]]], free: int) -> int | None:
+    """Pop the highest-priority ready task that fits ``free`` GPUs: the one a scan of every ready
+    task in priority order would start next (tasks it skipped fit no better now), or None."""
+    best = None
+    for k, heap in ready.items():
+        if heap and k <= free and (best is None or heap[0] < ready[best][0]):
+            best = k
+    return None if best is None else heapq.heappop(ready[best])[1]
 
 
 # ------------------------------------------------------------------------------------- report
@@ -687,11 +706,12 @@ def report(pred: Prediction, ns: Iterable[int] = (1, 4, 8, 24)) -> str:
     lines.append("")
     lines += [f"  {s.stage}: {s.note}" for s in pred.stages if s.note]
     lines.append("")
-    upto = [t for t in pred.tasks if t.stage in ("synth", "ingest", "partition", "train_block")]
+    whole = _Graph(pred.tasks)
+    upto = _Graph(t for t in pred.tasks if t.stage in ("synth", "ingest", "partition", "train_block"))
     lines.append(f"makespan (list scheduling of the graph, longest path first) on N {unit}:")
     for n in ns:
-        lines.append(f"  N={n:<3d} whole graph {_hours(makespan(pred.tasks, n)):>9}   "
-                     f"through train_block {_hours(makespan(upto, n)):>9}")
+        lines.append(f"  N={n:<3d} whole graph {_hours(whole.schedule(n)):>9}   "
+                     f"through train_block {_hours(upto.schedule(n)):>9}")
     if pred.notes or pred.warnings:
         lines.append("")
     lines += [f"  assumption: {n}" for n in pred.notes]
@@ -706,4 +726,5 @@ def report(pred: Prediction, ns: Iterable[int] = (1, 4, 8, 24)) -> str:
 
 
 def makespans(pred: Prediction, ns: Iterable[int] = (1, 4, 8, 24)) -> dict[int, float]:
-    return {n: makespan(pred.tasks, n) for n in ns}
+    graph = _Graph(pred.tasks)
+    return {n: graph.schedule(n) for n in ns}

@@ -13,6 +13,7 @@ import dataclasses
 import json
 import math
 import os
+import reprlib
 import shutil
 import sys
 import tempfile
@@ -21,11 +22,94 @@ import typing
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
+import yaml
+
 T = TypeVar("T")
 
 
 class BadInput(Exception):
     """A user-facing error: one line naming the file, key or value and what was expected."""
+
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxstring, _REPR.maxother, _REPR.maxlong = 3, 60, 60, 40
+_REPR.maxlist = _REPR.maxtuple = _REPR.maxdict = _REPR.maxset = 8
+
+
+def short_repr(value: Any, limit: int = 80) -> str:
+    """``repr`` of a user's value for an error line, at most ``limit`` characters: a huge or deeply
+    shared value (YAML aliases) must not make the error itself take minutes and gigabytes."""
+    try:
+        text = _REPR.repr(value)
+    except Exception:  # a repr that raises (an int past the digit limit) still gets a name
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+class _Refused(yaml.YAMLError):
+    """YAML that parses but is refused: aliases, anchors, duplicate keys."""
+
+
+class _StrictSafeLoader(yaml.SafeLoader):
+    """SafeLoader without anchors, aliases or duplicate keys: an alias can multiply a 600-byte file
+    into gigabytes (a "billion laughs"), and with a duplicate key the later block silently wins."""
+
+    def compose_node(self, parent, index):
+        event = self.peek_event()
+        if isinstance(event, yaml.AliasEvent):
+            raise _Refused(f"line {event.start_mark.line + 1}: YAML alias *{event.anchor} is not allowed "
+                           "(anchors and aliases can hide or multiply values; write the value out)")
+        if getattr(event, "anchor", None) is not None:
+            raise _Refused(f"line {event.start_mark.line + 1}: YAML anchor &{event.anchor} is not allowed "
+                           "(anchors and aliases can hide or multiply values; write the value out)")
+        return super().compose_node(parent, index)
+
+    def construct_mapping(self, node, deep=False):
+        lines: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            if isinstance(key_node, yaml.ScalarNode):
+                key, line = self.construct_object(key_node), key_node.start_mark.line + 1
+                if key in lines:
+                    raise _Refused(f"duplicate key {short_repr(key)} at lines {lines[key]} and {line} "
+                                   "(expected each key once: the later would silently win)")
+                lines[key] = line
+        return super().construct_mapping(node, deep)
+
+
+def load_yaml(text: str, where: str, what: str = "file") -> Any:
+    """Plain data from YAML ``text`` through the strict safe loader; ``where`` and ``what`` name
+    it in the one-line ``BadInput`` for invalid or refused YAML."""
+    loader = _StrictSafeLoader(text)
+    try:
+        return loader.get_single_data()
+    except _Refused as e:
+        raise BadInput(f"{where}: {e}") from None
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        at = f" at line {mark.line + 1}" if mark else ""
+        raise BadInput(f"{where}: {what} is not valid YAML{at} ({str(e).splitlines()[0]})") from None
+    except ValueError as e:  # a scalar the constructor cannot build (an int of 5000 digits)
+        raise BadInput(f"{where}: {what} is not valid YAML ({short_repr(str(e))})") from None
+    except RecursionError:
+        raise BadInput(f"{where}: {what} nests too deeply (expected a config's few levels)") from None
+    finally:
+        loader.dispose()
+
+
+def read_yaml(path: str | os.PathLike, what: str = "file") -> Any:
+    """A YAML file's data (see :func:`load_yaml`); unreadable or non-UTF-8 files are one-line
+    ``BadInput`` naming ``path`` and ``what`` it is."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as e:
+        raise BadInput(f"{path}: cannot read {what} ({e.strerror})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise BadInput(f"{path}: {what} is not UTF-8 text (byte {e.start}: "
+                       f"{raw[e.start:e.start + 1]!r})") from None
+    return load_yaml(text, str(path), what)
 
 
 def doc(text: str, default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING):
@@ -55,10 +139,10 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
                 return _coerce(value, arg, where)
             except BadInput as e:
                 errors.append(str(e))
-        raise BadInput(f"{where}: expected {_type_name(tp)}, got {value!r}")
+        raise BadInput(f"{where}: expected {_type_name(tp)}, got {short_repr(value)}")
     if origin is typing.Literal:
         if value not in args:
-            raise BadInput(f"{where}: expected one of {list(args)}, got {value!r}")
+            raise BadInput(f"{where}: expected one of {list(args)}, got {short_repr(value)}")
         return value
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
@@ -66,7 +150,7 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
         return parse(tp, value, where)
     if origin in (list, tuple):
         if not isinstance(value, (list, tuple)):
-            raise BadInput(f"{where}: expected a list, got {value!r}")
+            raise BadInput(f"{where}: expected a list, got {short_repr(value)}")
         if origin is tuple and args and args[-1] is not Ellipsis:
             if len(value) != len(args):
                 raise BadInput(f"{where}: expected {len(args)} items, got {len(value)}")
@@ -76,25 +160,25 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
         return tuple(out) if origin is tuple else out
     if origin is dict:
         if not isinstance(value, dict):
-            raise BadInput(f"{where}: expected a mapping, got {value!r}")
+            raise BadInput(f"{where}: expected a mapping, got {short_repr(value)}")
         return {str(k): _coerce(v, args[1] if args else Any, f"{where}.{k}") for k, v in value.items()}
     if tp is bool:
         if not isinstance(value, bool):
-            raise BadInput(f"{where}: expected true or false, got {value!r}")
+            raise BadInput(f"{where}: expected true or false, got {short_repr(value)}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise BadInput(f"{where}: expected an integer, got {value!r}")
+            raise BadInput(f"{where}: expected an integer, got {short_repr(value)}")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise BadInput(f"{where}: expected a number, got {value!r}")
+            raise BadInput(f"{where}: expected a number, got {short_repr(value)}")
         if not math.isfinite(value):
-            raise BadInput(f"{where}: expected a finite number, got {value!r}")
+            raise BadInput(f"{where}: expected a finite number, got {short_repr(value)}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
-            raise BadInput(f"{where}: expected a string, got {value!r}")
+            raise BadInput(f"{where}: expected a string, got {short_repr(value)}")
         return value
     raise TypeError(f"unsupported recipe field type {tp!r} at {where}")
 
@@ -139,19 +223,19 @@ def check_inputs(inputs: typing.Mapping[str, Any], stage: str, required: typing.
     required, optional, prefixes = list(required), list(optional), tuple(prefixes)
     for k in required:
         if k not in inputs:
-            raise BadInput(f"{stage}: missing input {k!r} (got {sorted(inputs)})")
+            raise BadInput(f"{stage}: missing input {short_repr(k)} (got {short_repr(sorted(inputs))})")
     known = set(required) | set(optional)
     unknown = sorted(k for k in inputs if k not in known and not k.startswith(prefixes))
     if unknown:
         expected = ", ".join([*required, *optional, *(f"{p}<id>" for p in prefixes)])
-        raise BadInput(f"{stage}: unknown input {unknown[0]!r} (expected {expected})")
+        raise BadInput(f"{stage}: unknown input {short_repr(unknown[0])} (expected {expected})")
 
 
 def need(recipe: Any, ok: bool, key: str, what: str) -> None:
     """A recipe's ``validate`` check: ``need(self, self.steps >= 1, "steps", "at least 1")`` raises
     ``BadInput("steps: expected at least 1, got 0")`` when ``ok`` is false."""
     if not ok:
-        raise BadInput(f"{key}: expected {what}, got {getattr(recipe, key)!r}")
+        raise BadInput(f"{key}: expected {what}, got {short_repr(getattr(recipe, key))}")
 
 
 def load_recipe(cls: type[T], path: str | os.PathLike | None = None, sets: typing.Iterable[str] = (),
@@ -162,16 +246,9 @@ def load_recipe(cls: type[T], path: str | os.PathLike | None = None, sets: typin
 
     Example: ``load_recipe(Recipe, None, ["steps=ten"], "train")`` raises
     ``BadInput("train.steps: expected an integer, got 'ten'")``."""
-    import yaml
-
     data: dict[str, Any] = {}
     if path is not None:
-        try:
-            loaded = yaml.safe_load(Path(path).read_text())
-        except OSError as e:
-            raise BadInput(f"{path}: cannot read recipe ({e.strerror})") from None
-        except yaml.YAMLError as e:
-            raise BadInput(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+        loaded = read_yaml(path, "recipe")
         if loaded is not None and not isinstance(loaded, dict):
             raise BadInput(f"{path}: expected a mapping of recipe keys")
         data = dict(loaded or {})
@@ -188,10 +265,7 @@ def load_recipe(cls: type[T], path: str | os.PathLike | None = None, sets: typin
             node = node.setdefault(part, {})
             if not isinstance(node, dict):
                 raise BadInput(f"--set {item}: {part} is not a mapping")
-        try:
-            node[leaf] = yaml.safe_load(value)
-        except yaml.YAMLError as e:
-            raise BadInput(f"--set {item}: value is not valid YAML ({str(e).splitlines()[0]})") from None
+        node[leaf] = load_yaml(value, f"--set {item}", "value")
     data.update({k: v for k, v in (extra or {}).items() if v is not None})
     return parse(cls, data, where)
 
