@@ -21,10 +21,9 @@ from workers.common import BadInput
 def _store(cfg, base: Path):
     from orchestrator.store import Store
 
-    url = cfg.store.url
-    if "://" not in url:
-        url = str((base / url).resolve())
-    return Store(url, shared=cfg.store.shared)
+    from orchestrator import config
+
+    return Store(config.store_location(cfg, base), shared=cfg.store.shared)
 
 
 def _export_scene(store, digest: str, dest: Path) -> Path:
@@ -38,6 +37,16 @@ def _export_scene(store, digest: str, dest: Path) -> Path:
     for path in [dest, *dest.rglob("*")]:
         path.chmod(0o755 if path.is_dir() else 0o644)
     return dest
+
+
+def _scenes_dir(store, base: Path) -> Path | None:
+    """Where ``run`` exports scenes: beside a local store (configs/.store -> configs/scenes/), else
+    beside the config, unless that is Ray's temporary copy of a job's working dir (then none)."""
+    from orchestrator import config
+
+    if store.protocol == "local":
+        return Path(store.url).parent / "scenes"
+    return None if config.ray_job_copy(base) else base / "scenes"
 
 
 def _connect(cfg, address: str | None) -> str:
@@ -88,9 +97,9 @@ def _rollback(store, run_id, driver, created: bool) -> None:
 def cmd_run(args) -> int:
     from orchestrator import config, monitor
 
-    cfg, base = config.load(args.config)
+    cfg, base = config.load(args.config, store=args.store)
     local = "://" not in cfg.store.url
-    created = local and not (base / cfg.store.url).exists()
+    created = local and not Path(config.store_location(cfg, base)).exists()
     store = _store(cfg, base)
     for old in store.close_interrupted_runs():
         print(f"closed run {old}: its driver is gone (interrupted); a rerun resumes its checkpoints")
@@ -126,8 +135,12 @@ def cmd_run(args) -> int:
     store.finish_run(run_id, "succeeded" if ok else "failed")
     print(monitor.summary(runs, time.time() - t0))
     print(f"run {run_id} ({mode}): {'succeeded' if ok else 'failed'}; store {store.url}")
-    if ok and "package" in runs:
-        scene = _export_scene(store, runs["package"].digest, base / "scenes" / cfg.name)
+    scenes = _scenes_dir(store, base)
+    if ok and "package" in runs and scenes is None:
+        print(f"scene: package output {runs['package'].digest} in the store (no local folder to export "
+              "to: the config lies in Ray's temporary copy of the working dir)")
+    elif ok and "package" in runs:
+        scene = _export_scene(store, runs["package"].digest, scenes / cfg.name)
         if "viewer_check" in runs:  # the check's screenshots and compared views, beside the scene
             _export_scene(store, runs["viewer_check"].digest, scene / "check")
         print(f"scene: {scene}\nview it: python -m orchestrator serve {scene}")
@@ -145,7 +158,7 @@ def cmd_plan(args) -> int:
     from orchestrator.dag import Driver
     from workers import ingest, partition
 
-    cfg, base = config.load(args.config)
+    cfg, base = config.load(args.config, store=args.store)
     if cfg.source.kind != "synth" and not (base / cfg.source.path).exists():
         blocks, _ = costmodel.blocks_from_grid(cfg, costmodel.capture_for(cfg))
         plan = costmodel.graph_nodes(cfg, blocks, base)
@@ -157,7 +170,7 @@ def cmd_plan(args) -> int:
         print()
         print(costmodel.report(costmodel.predict(cfg, plan=plan, base=base)))
         return 0
-    created = "://" not in cfg.store.url and not (base / cfg.store.url).exists()
+    created = "://" not in cfg.store.url and not Path(config.store_location(cfg, base)).exists()
     store = _store(cfg, base)
     # The record pins the prefix against a concurrent gc while it is computed. A plan is not a
     # run: the record goes when the plan ends (the prefix's actions stay cached), and a plan that
@@ -198,7 +211,7 @@ def cmd_status(args) -> int:
     from orchestrator import config
 
     _at_least("--last", args.last, 1)
-    cfg, base = config.load(args.config)
+    cfg, base = config.load(args.config, store=args.store)
     store = _store(cfg, base)
     runs = store.list_runs()
     if not runs:
@@ -221,7 +234,7 @@ def cmd_status(args) -> int:
 def cmd_report(args) -> int:
     from orchestrator import config
 
-    cfg, base = config.load(args.config)
+    cfg, base = config.load(args.config, store=args.store)
     store = _store(cfg, base)
     runs = [r for r in store.list_runs() if not r["run_id"].startswith("plan-")]
     rec = next((r for r in runs if r["run_id"] == args.run), None) if args.run else (
@@ -238,7 +251,7 @@ def cmd_report(args) -> int:
 def cmd_gc(args) -> int:
     from orchestrator import config
 
-    cfg, base = config.load(args.config)
+    cfg, base = config.load(args.config, store=args.store)
     store = _store(cfg, base)
     from orchestrator.store import Roots
 
@@ -252,7 +265,7 @@ def cmd_verify(args) -> int:
 
     if args.sample is not None:
         _at_least("--sample", args.sample, 1)
-    cfg, base = config.load(args.config)
+    cfg, base = config.load(args.config, store=args.store)
     store = _store(cfg, base)
     report = store.verify(sample=args.sample)
     print(f"verified {report.checked} objects ({report.bytes} bytes) in {store.url}: "
@@ -277,19 +290,23 @@ def _os_error(args, e: OSError) -> tuple[str, int]:
     error has none, the config's store) and the exit code."""
     where = e.filename
     if where is None and getattr(args, "config", None):
-        where = _store_named_by(args.config)
+        where = _store_named_by(args.config, getattr(args, "store", None))
     return (f"{where}: " if where else "") + (e.strerror or str(e)), 2 if e.errno in _PATH_ERRNOS else 1
 
 
-def _store_named_by(path: str) -> str | None:
+def _store_named_by(path: str, store: str | None = None) -> str | None:
     """The store a config names (for an error that names no file), or None if it cannot be read."""
     from orchestrator import config
 
     try:
-        cfg, base = config.load(path)
+        cfg, base = config.load(path, store=store)
     except BadInput:
         return None
     return f"store {config.store_location(cfg, base)}"
+
+
+STORE_HELP = ("store URL or path instead of the config's store.url (a relative path is taken from "
+              "the current directory); not part of any cache key")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -304,27 +321,33 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("synth", help="generate the procedural city (see --help of that command)")
     r = sub.add_parser("run", help="run the graph on Ray (embedded single node or a cluster)")
     r.add_argument("config")
+    r.add_argument("--store", help=STORE_HELP)
     r.add_argument("--address", help="Ray address: local, auto or ray://... (default: "
                                      "$RAY_ADDRESS, else the config's ray.address)")
     r.set_defaults(fn=cmd_run)
     pl = sub.add_parser("plan", help="print the graph the run would execute")
     pl.add_argument("config")
+    pl.add_argument("--store", help=STORE_HELP)
     pl.set_defaults(fn=cmd_plan)
     st = sub.add_parser("status", help="recent runs and their node states")
     st.add_argument("config")
+    st.add_argument("--store", help=STORE_HELP)
     st.add_argument("--last", type=int, default=5)
     st.set_defaults(fn=cmd_status)
     rp = sub.add_parser("report", help="error against run time for a run")
     rp.add_argument("config")
+    rp.add_argument("--store", help=STORE_HELP)
     rp.add_argument("--run", help="run id (default: the latest)")
     rp.add_argument("--out", help="output folder (index.html, PNG plots, report.json)")
     rp.set_defaults(fn=cmd_report)
     g = sub.add_parser("gc", help="delete artifacts unreachable from the kept runs")
     g.add_argument("config")
+    g.add_argument("--store", help=STORE_HELP)
     g.add_argument("--grace-s", type=float, default=3600.0)
     g.set_defaults(fn=cmd_gc)
     v = sub.add_parser("verify", help="rehash the store's objects")
     v.add_argument("config")
+    v.add_argument("--store", help=STORE_HELP)
     v.add_argument("--sample", type=int, default=None, help="check only N random objects")
     v.set_defaults(fn=cmd_verify)
     serve.add_parser(sub)

@@ -7,6 +7,8 @@ Stage recipes are the workers' own ``Recipe`` dataclasses, so a key means the sa
 
 from __future__ import annotations
 
+import dataclasses
+
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -141,8 +143,11 @@ class Config:
                 raise BadInput(f"browser_check: on, but {why}")
 
 
-def load(path: str | Path) -> tuple[Config, Path]:
-    """Read a config file; returns the config and the folder relative paths are resolved from."""
+def load(path: str | Path, store: str | None = None) -> tuple[Config, Path]:
+    """Read a config file; returns the config and the folder relative paths are resolved from.
+
+    ``store`` (the CLI's ``--store``) replaces ``store.url``; a relative path is taken from the
+    current directory, where the user typed it, not from the config's folder."""
     path = Path(path)
     data = read_yaml(path, "config")
     if data is None:  # an empty file would run the demo city into a new store
@@ -151,6 +156,9 @@ def load(path: str | Path) -> tuple[Config, Path]:
         raise BadInput(f"{path}: expected a mapping at the top level")
     try:
         cfg = parse(Config, data)
+        if store is not None:
+            url = store if "://" in store else str(Path(store).resolve())
+            cfg = dataclasses.replace(cfg, store=dataclasses.replace(cfg.store, url=url))
         _check_store(store_location(cfg, path.resolve().parent))
     except BadInput as e:
         raise BadInput(f"{path}: {e}") from None
@@ -167,7 +175,15 @@ def _check_store(url: str) -> None:
     """Refuse, before anything is opened, a store that cannot be one: a local path through a file,
     an fsspec protocol that does not exist or whose package is not installed."""
     if url.startswith("file://") or "://" not in url:
-        _check_store_folder(Path(url.removeprefix("file://")))
+        root = Path(url.removeprefix("file://"))
+        copy = ray_job_copy(root)
+        if copy is not None:
+            raise BadInput(
+                f"store.url: {root} lies in Ray's temporary copy of the job's working dir ({copy}), "
+                "which goes with the Ray session: pass --store with an absolute path (ray job submit "
+                "--working-dir . -- python -m orchestrator run CONFIG --store \"$PWD/configs/.store\") "
+                "or a shared URL such as s3://bucket/cityweb")
+        _check_store_folder(root)
         return
     import fsspec
 
@@ -180,6 +196,17 @@ def _check_store(url: str) -> None:
     except ImportError as e:
         raise BadInput(f"store.url: protocol {short_repr(proto)} needs a package that is not installed "
                        f"({str(e).splitlines()[0][:80]})") from None
+
+
+def ray_job_copy(path: Path) -> Path | None:
+    """The folder of Ray's uploaded copy of a job's working dir that ``path`` lies in, if any
+    (``<ray temp>/session_*/runtime_resources/working_dir_files/_ray_pkg_<hash>``): under
+    ``ray job submit --working-dir``, relative paths resolve there, and it is deleted with the session."""
+    parts = Path(path).parts
+    for i, part in enumerate(parts):
+        if part.startswith("_ray_pkg_") and "runtime_resources" in parts[:i]:
+            return Path(*parts[:i + 1])
+    return None
 
 
 def _check_store_folder(root: Path) -> None:

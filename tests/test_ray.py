@@ -11,6 +11,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+import yaml
 
 from test_orchestrator import tiny_config
 
@@ -92,25 +93,52 @@ def loopback_cluster(tmp_path):
 
 
 def test_job_submit_on_loopback_cluster(tmp_path, loopback_cluster):
+    """The README's cluster command, from a project folder whose config keeps its store relative
+    (``.store``): without ``--store`` the job refuses up front (the store would land in Ray's
+    temporary copy of the working dir); with it, the store and scene stay in the project, where
+    a local rerun finds every node cached."""
     c = loopback_cluster
-    cfg = tiny_config(tmp_path)
+    project = tmp_path / "project"
+    (project / "configs").mkdir(parents=True)
+    (project / ".gitignore").write_text("/configs/.store/\n/configs/scenes/\n")
+    data = yaml.safe_load(tiny_config(tmp_path).read_text())
+    data["store"]["url"] = ".store"
+    (project / "configs" / "tiny.yaml").write_text(yaml.safe_dump(data))
     env = {**c["env"], "RAY_API_SERVER_ADDRESS": c["dashboard"]}
-    job = subprocess.run(
-        ["ray", "job", "submit", "--submission-id", "cityweb-test", "--",
-         sys.executable, "-m", "orchestrator", "run", str(cfg)],
-        env=env, capture_output=True, text=True, timeout=600)
+
+    def submit(sub_id, *extra):
+        for attempt in range(30):  # the head's job agent may still be starting
+            proc = subprocess.run(
+                ["ray", "job", "submit", "--submission-id", f"{sub_id}-{attempt}", "--working-dir",
+                 ".", "--", sys.executable, "-m", "orchestrator", "run", "configs/tiny.yaml", *extra],
+                env=env, cwd=project, capture_output=True, text=True, timeout=600)
+            if "No available agent" not in proc.stdout + proc.stderr:
+                return proc
+            time.sleep(2)
+        return proc
+
+    refused = submit("cityweb-refused")
+    assert refused.returncode != 0
+    assert "Ray's temporary copy of the job's working dir" in refused.stdout + refused.stderr
+    assert not (project / "configs" / ".store").exists()
+    job = submit("cityweb-test", "--store", str(project / "configs" / ".store"))
     assert job.returncode == 0, (job.stdout + job.stderr)[-4000:]
     assert "succeeded" in job.stdout
+    assert (project / "configs" / "scenes" / "tiny" / "manifest.json").is_file()
     # Artifacts are in the store: every node has an action whose outputs verify.
     from orchestrator.store import Store
 
-    store = Store(str(tmp_path / "store"))
+    store = Store(str(project / "configs" / ".store"))
     runs = [r for r in store.list_runs() if r.get("state") == "succeeded"]
     assert runs and all(n["state"] == "done" for n in runs[-1]["nodes"].values())
     assert store.verify().ok
+    local = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    again = orchestrator("run", "configs/tiny.yaml", cwd=project, env=local)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert " 0 computed, " in again.stdout and "(cache)" in again.stdout
     # The dashboard's job API lists the job (token required: auth stays on).
     jobs = json.loads(_get(f"{c['dashboard']}/api/jobs/", c["token"]))
-    assert any(j.get("submission_id") == "cityweb-test" and j["status"] == "SUCCEEDED"
+    assert any(j.get("submission_id", "").startswith("cityweb-test") and j["status"] == "SUCCEEDED"
                for j in jobs)
     with pytest.raises(urllib.error.HTTPError):
         urllib.request.urlopen(f"{c['dashboard']}/api/jobs/", timeout=10)
@@ -128,5 +156,5 @@ def test_job_submit_on_loopback_cluster(tmp_path, loopback_cluster):
     assert psnr, f"per-block PSNR metric not exported under any of {monitor.PSNR.exported()}"
     assert psnr[0] > 0
     # The run record keeps the same final values, whatever the exporter did with them.
-    live = runs[-1]["nodes"][node]["live"]
+    live = runs[0]["nodes"][node]["live"]
     assert live["psnr"] == pytest.approx(psnr[0]) and live["step"] > 0
