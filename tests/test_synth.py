@@ -1,11 +1,14 @@
 """The procedural city (workers/synth.py): determinism, COLMAP round trips, depth against the
-geometry, non-repeating textures, the capture, bad recipes, and (slow) pycolmap's own SfM."""
+geometry, non-repeating textures, the capture, bad recipes, and (slow) pycolmap's own SfM; the
+town style: its grid layout and facades, off-path eval views, the georeferenced model, the
+SfM-like sparse points, and the city's output pinned to its bytes from before the town."""
 
 from __future__ import annotations
 
 import OpenImageIO as oiio  # noqa: F401  (before pycolmap)
 
 import dataclasses
+import hashlib
 import json
 from pathlib import Path
 
@@ -329,6 +332,13 @@ def test_street_views_and_sky(tiny_out):
     ({"colmap_format": "xml"}, "colmap_format"),
     ({"fov_deg": "wide"}, "fov_deg"),
     ({"colour": "red"}, "colour"),
+    ({"style": "village"}, "style"),
+    ({"town": {"grid": 0}}, "town.grid"),
+    ({"town": {"footprint_m": [10, 25]}}, "town.footprint_m"),
+    ({"town": {"street_m": 30}}, "town.street_m"),
+    ({"town": {"texture_fraction": 0}}, "town.texture_fraction"),
+    ({"town": {"offpath_altitude_m": 0}}, "town.offpath_altitude_m"),
+    ({"town": {"offset_m": [1, 2]}}, "town.offset_m"),
 ])
 def test_bad_recipe_is_one_line(data, key):
     with pytest.raises(BadInput) as e:
@@ -402,3 +412,196 @@ def test_sfm_recovers_the_poses(tmp_path):
     err = [np.linalg.norm(img.projection_center() - truth[img.name][:, 3])
            for _, img in rec.images.items() if img.has_pose]
     assert np.median(err) < 5.0
+
+
+# ----------------------------------------------------------------------------------------------- town
+
+# The city's tiny output as it was before the town style existed: sha256 over "path\0sha256(file)\n"
+# of every file in path order (images, depth, sparse/*.bin, synth.json).
+TINY_CITY_DIGEST = "9dde97538bf42463eb38f9c3934583c277e6b82c6baa96ac14725ac8239c7fcd"
+
+TOWN = {
+    "style": "town", "seed": 2, "width": 40, "height": 30, "supersample": 1,
+    "capture": {"circles": 2, "images_per_circle": 4, "altitude_m": [70.0, 120.0], "radius_m": [105.0, 150.0]},
+    "town": {"offpath_views": 3, "points_per_image": 20},
+}
+
+
+def town(**over) -> synth.Recipe:
+    data = json.loads(json.dumps(TOWN))
+    for k, v in over.items():
+        if isinstance(v, dict):
+            data.setdefault(k, {}).update(v)
+        else:
+            data[k] = v
+    return parse(synth.Recipe, data, "synth")
+
+
+@pytest.fixture(scope="module")
+def town_out(tmp_path_factory) -> tuple[synth.Recipe, Path, dict]:
+    recipe = town()
+    out = tmp_path_factory.mktemp("town_a")
+    return recipe, out, synth.run(recipe, {}, out)
+
+
+def _tree_digest(folder: Path) -> str:
+    h = hashlib.sha256()
+    for rel, data in sorted(_files(folder).items()):
+        h.update(f"{rel}\0{hashlib.sha256(data).hexdigest()}\n".encode())
+    return h.hexdigest()
+
+
+def test_city_output_is_unchanged_by_the_town(tiny_out):
+    recipe, out, _ = tiny_out
+    assert recipe.style == "city"
+    assert _tree_digest(out) == TINY_CITY_DIGEST
+    recorded = _meta(out)["recipe"]
+    assert "style" not in recorded and "town" not in recorded
+    assert parse(synth.Recipe, recorded, "synth") == recipe
+
+
+def test_town_is_a_grid_of_box_buildings(town_out):
+    recipe, out, _ = town_out
+    t = recipe.town
+    city = synth.build_city(recipe)
+    assert city.style == "town" and city.n_buildings == t.grid ** 2 == 49
+    bld = np.flatnonzero(city.box_kind < 2)
+    assert len(bld) == 49 and np.all(city.box_kind[bld] == 0) and np.all(city.box_cs[bld] == [1.0, 0.0])
+    half = t.grid * t.pitch_m / 2
+    cell = (city.box_c[bld] + half) / t.pitch_m - 0.5               # lattice coordinates
+    assert sorted(map(tuple, np.round(cell).astype(int).tolist())) == [(i, j) for i in range(7) for j in range(7)]
+    # Off the asphalt: every building inside its cell minus the half streets.
+    room = (t.pitch_m - t.street_m) / 2
+    assert np.all(np.abs(cell - np.round(cell)) * t.pitch_m + city.box_h[bld] <= room + 1e-9)
+    sides = 2 * city.box_h[bld]
+    assert sides.min() >= t.footprint_m[0] and sides.max() <= t.footprint_m[1]
+    heights = city.box_z[bld, 1]
+    assert heights.min() >= 8.0 and heights.max() <= 60.0 and heights.max() - heights.min() > 35
+    assert len(city.roads) == 2 * (t.grid + 1) and city.bounds()["max"][0] == pytest.approx(half)
+    assert len(city.ell_c) == t.n_trees and 0 < city.bld["glossy"].sum() < 49
+    for p in city.ell_c:                                              # trees between the buildings
+        assert min(synth._rect_point_dist(city.box_c[b], city.box_cs[b], city.box_h[b], p[:2]) for b in bld) > 0.8
+        assert np.min(np.abs(np.concatenate([p[0] - city.roads[:, 0], p[1] - city.roads[:, 1]]))) > t.street_m / 2
+    # The views see buildings.
+    seen = [np.mean(np.load(out / im["depth"]) < 200) for im in _meta(out)["images"]]
+    assert min(seen) > 0.2
+
+
+def test_town_facades_are_high_contrast_window_grids():
+    recipe = town()
+    city = synth.build_city(recipe)
+    b = int(np.argmax(city.box_z[:, 1] * (city.box_kind == 0)))
+    top = city.box_z[b, 1]
+    u, v = np.meshgrid(np.arange(0, 2 * city.box_h[b, 1], 0.05), np.arange(0, top, 0.05))
+    alb, win = synth.town_facade_albedo(city, recipe.seed, np.full(u.size, b), np.zeros(u.size, int),
+                                        u.ravel(), v.ravel())
+    lum = alb @ [0.3, 0.59, 0.11]
+    assert np.percentile(lum[~win], 5) > 8 * np.percentile(lum[win], 95)      # dark glass, bright wall
+    rows = win.reshape(u.shape).any(1).astype(int)                            # one window row a floor
+    n_rows = int(np.sum(np.diff(rows) == 1) + rows[0])
+    fh = city.bld["floor_h"][city.box_owner[b]]
+    assert abs(fh - 3.5) <= 0.2 and n_rows in (int(top // fh), int(top // fh) + 1)
+
+
+def test_town_offpath_views_are_eval_only(town_out, tmp_path):
+    from workers import ingest
+
+    recipe, out, metrics = town_out
+    meta = _meta(out)
+    t = recipe.town
+    n = recipe.n_images
+    assert n == 8 + 3 and metrics["n_images"] == n and metrics["n_eval_offpath"] == 3
+    offpath = [im for im in meta["images"] if im["kind"] == "offpath"]
+    assert meta["eval_offpath"] == [im["name"] for im in offpath] == [f"{i:04d}.png" for i in (8, 9, 10)]
+    assert meta["eval"] == ["0000.png", *meta["eval_offpath"]]      # interleaved, then off-path
+    city = synth.build_city(recipe)
+    for im in meta["images"]:
+        c2w = np.array(im["c2w"])
+        C, fwd = c2w[:, 3], c2w[:, 2]
+        radius = np.hypot(C[0], C[1])
+        if im["kind"] == "offpath":
+            assert im["split"] == "eval"
+            assert radius == pytest.approx(t.offpath_radius_m, abs=1e-9)
+            assert C[2] == pytest.approx(t.offpath_altitude_m, abs=1e-9)
+            assert fwd @ (-C / np.linalg.norm(C)) == pytest.approx(1.0, abs=1e-12)   # at the centre
+            assert synth._clearance(city, C) >= synth._OFFPATH_CLEAR_M
+        else:
+            assert im["kind"] == "aerial" and radius > 90 and C[2] > 60
+    scene = ingest.run(parse(ingest.Recipe, {}, "ingest"), {"source": out}, tmp_path / "scene")
+    assert scene["n_eval"] == 4
+    split = {c["name"]: c["split"] for c in json.loads((tmp_path / "scene" / "scene.json").read_text())["cameras"]}
+    assert all(split[name] == "eval" for name in meta["eval_offpath"])
+    loaded = ingest.Scene.load(tmp_path / "scene")  # the scene keeps which eval views are off-path
+    assert [c.name for c in loaded.eval_offpath] == meta["eval_offpath"]
+    assert [c.name for c in loaded.eval_interleaved] == ["0000.png"]
+
+
+def test_town_model_is_georeferenced(town_out):
+    recipe, out, _ = town_out
+    meta = _meta(out)
+    offset = np.array(recipe.town.offset_m)
+    assert offset.tolist() == [500000.0, 4000000.0, 0.0]
+    assert np.array_equal(np.array(meta["world_from_source"])[:3, 3], -offset)
+    rec = pycolmap.Reconstruction(str(out / "sparse"))
+    truth = {im["name"]: np.array(im["c2w"]) for im in meta["images"]}
+    assert rec.num_images() == recipe.n_images
+    for _, img in rec.images.items():
+        c2w = img.cam_from_world().inverse().matrix()
+        assert np.abs(c2w[:, :3] - truth[img.name][:, :3]).max() < 1e-12
+        assert np.abs(c2w[:, 3] - offset - truth[img.name][:, 3]).max() < 1e-6
+    xyz = np.array([pt.xyz for _, pt in rec.points3D.items()])
+    assert np.all(np.abs(xyz[:, :2]).min(0) > offset[:2] - 1000)          # all shifted
+    local = xyz - offset
+    dist = _surface_distance(synth.build_city(recipe), local)
+    assert dist.max() < 1e-4
+    assert rec.compute_mean_reprojection_error() < 1e-6
+
+
+def test_town_points_are_few_and_on_texture(town_out):
+    recipe, out, _ = town_out
+    meta = _meta(out)
+    rec = pycolmap.Reconstruction(str(out / "sparse"))
+    n_capture = recipe.n_images - recipe.n_offpath
+    assert 0.5 * n_capture * 20 <= rec.num_points3D() <= n_capture * 20   # town.points_per_image a view
+    offpath_ids = {im["image_id"] for im in meta["images"] if im["kind"] == "offpath"}
+    scores = {}
+    for im in meta["images"]:
+        score = synth.texture_score(oiio.ImageBuf(str(out / "images" / im["name"])).get_pixels(oiio.UINT8))
+        scores[im["image_id"]] = (score, np.sort(score[np.isfinite(np.load(out / im["depth"]))]))
+    ranks, multi = [], 0
+    for _, pt in rec.points3D.items():
+        seed = None
+        for el in pt.track.elements:
+            xy = rec.image(el.image_id).points2D[el.point2D_idx].xy - 0.5
+            if np.abs(xy - np.round(xy)).max() < 1e-9:                  # the seed: a pixel centre
+                seed = el.image_id, int(round(xy[1])), int(round(xy[0]))
+                break
+        assert seed is not None and seed[0] not in offpath_ids          # seeded in a capture view
+        score, ordered = scores[seed[0]]
+        value = score[seed[1], seed[2]]
+        assert value >= synth._MIN_TEXTURE                               # never on a flat pixel
+        ranks.append(np.searchsorted(ordered, value) / len(ordered))
+        multi += pt.track.length() > 1
+    assert np.median(ranks) > 0.7                 # among the most textured (uniform seeding: 0.5)
+    assert multi > 0.5 * rec.num_points3D()
+
+
+def test_town_same_seed_same_bytes(town_out, tmp_path):
+    recipe, out, _ = town_out
+    synth.run(recipe, {}, tmp_path / "b")
+    assert _tree_digest(tmp_path / "b") == _tree_digest(out)
+    synth.run(dataclasses.replace(recipe, seed=5), {}, tmp_path / "c")
+    assert (tmp_path / "c" / "images" / "0001.png").read_bytes() != (out / "images" / "0001.png").read_bytes()
+
+
+def test_town_config():
+    from orchestrator import config
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    cfg, _ = config.load(root / "town.yaml")
+    toy, _ = config.load(root / "toycity.yaml")
+    r = cfg.source.synth
+    assert cfg.name == "town" and r.style == "town" and (r.width, r.height) == (200, 150)
+    assert r.n_images == 72 + 8 and r.capture.circles == 2 and r.town.offpath_views == 8
+    for section in ("train", "lod", "refine", "bake", "partition", "store"):
+        assert getattr(cfg, section) == getattr(toy, section), section

@@ -247,6 +247,18 @@ class Scene:
     def eval(self) -> list[Camera]:
         return [c for c in self.cameras if c.split == "eval"]
 
+    @property
+    def eval_offpath(self) -> list[Camera]:
+        """Eval views away from the capture path (other radius or altitude): reported apart."""
+        names = set(self.meta.get("eval_offpath", ()))
+        return [c for c in self.cameras if c.split == "eval" and c.name in names]
+
+    @property
+    def eval_interleaved(self) -> list[Camera]:
+        """Eval views on the capture path, between training views."""
+        names = set(self.meta.get("eval_offpath", ()))
+        return [c for c in self.cameras if c.split == "eval" and c.name not in names]
+
     @classmethod
     def load(cls, folder: Path | str) -> "Scene":
         folder = Path(folder)
@@ -1006,9 +1018,12 @@ def _normalize(raw: _Raw, recipe: Recipe) -> _Norm:
     return _Norm(s, R, c0, how, mode, diameter)
 
 
-def _split(names: list[str], recipe: Recipe, source: Path, model_file: str) -> tuple[list[str], str]:
+def _split(names: list[str], recipe: Recipe, source: Path, model_file: str) -> tuple[list[str], str, list[str]]:
+    """Each image's split, how it was chosen, and the eval views off the capture path (the
+    procedural town's ``eval_offpath``: scored apart from the interleaved ones)."""
     eval_names = list(recipe.eval_names)
     how = "recipe eval_names"
+    offpath: list[str] = []
     if not eval_names and (source / "synth.json").is_file():
         meta = read_json(source / "synth.json", "synth.json")
         for key in ("eval_names", "eval_images", "eval"):
@@ -1016,6 +1031,12 @@ def _split(names: list[str], recipe: Recipe, source: Path, model_file: str) -> t
             if isinstance(v, list) and all(isinstance(x, str) for x in v):
                 eval_names, how = v, f"synth.json {key}"
                 break
+        v = meta.get("eval_offpath") if isinstance(meta, dict) else None
+        if v is not None:
+            if not (isinstance(v, list) and all(isinstance(x, str) and x in eval_names for x in v)):
+                raise BadInput(f"{source / 'synth.json'}: eval_offpath: expected a list of names from "
+                               "its eval list")
+            offpath = list(v)
     if eval_names:
         known = set(names)
         missing = [x for x in eval_names if x not in known]
@@ -1030,7 +1051,7 @@ def _split(names: list[str], recipe: Recipe, source: Path, model_file: str) -> t
         split, how = ["train"] * len(names), "none held out"
     if "train" not in split:
         raise BadInput(f"eval split: all {len(names)} images are eval ({how}); expected some training images")
-    return split, how
+    return split, how, offpath
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1043,7 +1064,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     source = Path(inputs["source"])
     raw = _read_source(source, recipe)
     shas, depths = _validate(raw, recipe, source)
-    split, split_how = _split(raw.names, recipe, source, raw.model_file)
+    split, split_how, offpath = _split(raw.names, recipe, source, raw.model_file)
     norm = _normalize(raw, recipe)
     Rw = np.einsum("ij,njk->nik", norm.R, raw.R)
     Cw = norm.points(raw.C)
@@ -1071,6 +1092,8 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
                 "scale": {"mode": norm.scale_mode, "factor": norm.s,
                           "footprint_diameter_source": norm.diameter_source},
                 "split": split_how, "recipe": to_dict(recipe)}
+        if offpath:  # only then: other scenes' scene.json stays byte-identical
+            meta["eval_offpath"] = offpath
         scene = Scene(cams, Pw, raw.rgb, norm.matrix(), norm.up_method, bounds, 0.0, meta, tmp)
         scene.save(tmp)
     n_eval = split.count("eval")

@@ -1,19 +1,43 @@
-"""The procedural city: a ground-truth dataset the whole pipeline can be tested on.
+"""The procedural scenes: ground-truth datasets the whole pipeline can be tested on.
 
-``run(recipe, {}, out)`` builds a city from ``recipe.seed`` (non-repeating textured ground with
-roads, sidewalks and plazas; buildings with window facades, roofs and setback towers, some of them
-glossy; trees; sky), flies a circular aerial capture at several altitudes around it (optionally
-adds street-level views), ray-casts every view exactly (vectorized numpy: ground plane, yawed
-boxes, ellipsoids, nearest hit, sun shadows, Blinn-Phong highlights) and writes
+``run(recipe, {}, out)`` builds a scene from ``recipe.seed`` in one of two makes (``style``):
+
+- ``city`` (default, the toycity): non-repeating textured ground with an irregular grid of roads,
+  sidewalks and plazas; buildings scattered off the roads with window facades, roofs and setback
+  towers, some of them glossy; trees; sky.
+- ``town``: a ``town.grid`` x ``town.grid`` lattice of box buildings on a ``town.pitch_m`` pitch with
+  straight streets between, high-contrast facades (dark glass in a bright wall, one row of windows
+  per ``town.floor_m`` floor), multi-octave noise on roofs and ground, trees between the buildings,
+  some glossy roofs; eval-only views off the capture path (``town.offpath_*``); SfM-like sparse
+  points (few, only on textured pixels); the COLMAP model shifted by a georeference offset
+  (``town.offset_m``), as a UTM-referenced export would be.
+
+The town is a preset by composition: its layout lives in the ``town`` sub-recipe (every field with
+a town default), used only when ``style`` is ``town``; the top-level layout fields (``extent_m``,
+``n_buildings``, ``height_range_m``, ``footprint_m``, ``tower_fraction``, ``n_trees``,
+``glossy_fraction``, ``points_per_image``) are the city's and the town ignores them. So
+``style: town`` alone gives the town, a config's explicit ``town.*`` keys win over its defaults,
+and the shared keys (image size, camera, capture, sun, eval_every, COLMAP format, sfm) mean the
+same for both. A city recipe's output is byte-identical to what it was before the town existed
+(its ``synth.json`` leaves out ``style`` and ``town``).
+
+It flies a circular aerial capture at several altitudes around the scene (optionally adds
+street-level views, and for the town the off-path eval views after all others), ray-casts every
+view exactly (vectorized numpy: ground plane, yawed boxes, ellipsoids, nearest hit, sun shadows,
+Blinn-Phong highlights) and writes
 
 - ``images/NNNN.png``: sRGB 8-bit RGB through OpenImageIO,
 - ``depth/NNNN.npy``: float32 z-depth along the optical axis of each pixel centre, inf for sky,
 - ``sparse/``: a COLMAP model through pycolmap (PINHOLE camera, true ``cam_from_world`` poses and
   points3D sampled from the depth maps with multi-view tracks; binary by default, text on request)
-  or, with ``sfm``, the model that pycolmap's own SfM estimates from the rendered images,
-- ``synth.json``: the recipe, the camera, every view's true ``c2w`` and split, the eval names.
+  or, with ``sfm``, the model that pycolmap's own SfM estimates from the rendered images; for the
+  town in coordinates shifted by ``town.offset_m`` (float64),
+- ``synth.json``: the recipe, the camera, every view's true ``c2w`` (never shifted), kind and
+  split, the eval names (``eval``: every held-out view, off-path ones included, so a reader of
+  ``eval`` never trains on them) and, for the town, ``eval_offpath`` (the off-path subset of
+  ``eval``) and ``world_from_source`` (the 4x4 that takes the shifted model back to the true frame).
 
-Frames: world z up, metres, origin at the centre of the city footprint, ground at z = 0; cameras
+Frames: world z up, metres, origin at the centre of the scene footprint, ground at z = 0; cameras
 OpenCV (x right, y down, z forward), pixel centres at +0.5.
 """
 
@@ -63,10 +87,45 @@ class Capture:
 
 
 @dataclass(frozen=True)
+class Town:
+    """The town's layout (used when style is 'town'; see the module docstring)."""
+
+    grid: int = doc("buildings per side of the square lattice", 7)
+    pitch_m: float = doc("distance between neighbouring building centres, metres; the streets run "
+                         "midway between, so the town's side is grid * pitch_m", 28.0)
+    street_m: float = doc("asphalt width of the streets, metres (2 m sidewalks beside it)", 7.0)
+    footprint_m: tuple[float, float] = doc(
+        "building side range, metres (each side drawn on its own; at most pitch_m - street_m, so "
+        "buildings stay off the asphalt)", (12.0, 19.0))
+    height_range_m: tuple[float, float] = doc("building height range, metres", (8.0, 60.0))
+    floor_m: float = doc("floor height, metres: one row of windows per floor (+-5 % per building)",
+                         3.5)
+    n_trees: int = doc("number of trees, between the buildings off the asphalt", 40)
+    glossy_fraction: float = doc("fraction of buildings with glossy roofs (and windows)", 0.3)
+    points_per_image: int = doc(
+        "sparse points seeded in each capture view (off-path views only observe them), SfM-like: "
+        "few, and only on textured pixels", 60)
+    texture_fraction: float = doc(
+        "points are seeded only on this most textured fraction of the surface pixels in each cell of "
+        "a 10 x 10 grid over a view (by the smaller eigenvalue of the local structure tensor, where "
+        "a feature detector fires)", 0.25)
+    offset_m: tuple[float, float, float] = doc(
+        "georeference offset added to every coordinate of the COLMAP model (a UTM-like export); "
+        "synth.json stays in the true frame", (500000.0, 4000000.0, 0.0))
+    offpath_views: int = doc(
+        "eval-only views off the capture path, appended after all others, looking at the centre", 8)
+    offpath_radius_m: float = doc("horizontal radius of the off-path views", 60.0)
+    offpath_altitude_m: float = doc("altitude above the ground of the off-path views", 45.0)
+
+
+@dataclass(frozen=True)
 class Recipe:
-    """The procedural city and its capture (defaults: the 'toycity' demo scene)."""
+    """The procedural scene and its capture (defaults: the 'toycity' demo scene)."""
 
     seed: int = doc("random seed: the same seed gives byte-identical output", 0)
+    style: Literal["city", "town"] = doc(
+        "make of the scene: 'city' (the toycity: irregular roads, scattered buildings; the layout "
+        "keys below) or 'town' (a grid of box buildings; its layout is the town section)", "city")
     extent_m: float = doc("side of the square city footprint, metres (the ground plane is infinite)",
                           200.0)
     n_buildings: int = doc("number of buildings (placed without overlap off roads and plazas)", 24)
@@ -85,6 +144,8 @@ class Recipe:
     sun_azimuth_deg: float = doc("sun azimuth, degrees counter-clockwise from +x", 35.0)
     sun_elevation_deg: float = doc("sun elevation above the horizon, degrees", 42.0)
     capture: Capture = doc("camera placement", default_factory=Capture)
+    town: Town = doc("the town's layout, used when style is 'town' (the city keys above are then "
+                     "unused)", default_factory=Town)
     eval_every: int = doc("hold out every N-th view (index % N == 0) for evaluation; 0: none", 8)
     points_per_image: int = doc(
         "sparse points sampled from each view's depth map into points3D (with their tracks in "
@@ -98,7 +159,11 @@ class Recipe:
     @property
     def n_images(self) -> int:
         c = self.capture
-        return c.circles * c.images_per_circle + c.street_views
+        return c.circles * c.images_per_circle + c.street_views + self.n_offpath
+
+    @property
+    def n_offpath(self) -> int:
+        return self.town.offpath_views if self.style == "town" else 0
 
     def validate(self) -> None:
         c = self.capture
@@ -129,7 +194,7 @@ class Recipe:
         need(c.circles >= 0, "capture.circles", "a count >= 0", c.circles)
         need(c.images_per_circle >= 0, "capture.images_per_circle", "a count >= 0", c.images_per_circle)
         need(c.street_views >= 0, "capture.street_views", "a count >= 0", c.street_views)
-        need(self.n_images >= 1, "capture",
+        need(self.n_images - self.n_offpath >= 1, "capture",
              "at least one view (circles * images_per_circle + street_views)", self.n_images)
         need(min(c.altitude_m) > 0, "capture.altitude_m", "positive altitudes", list(c.altitude_m))
         need(min(c.radius_m) >= 0, "capture.radius_m", "radii >= 0", list(c.radius_m))
@@ -143,6 +208,31 @@ class Recipe:
         need(self.points_per_image >= 0, "points_per_image", "a count >= 0", self.points_per_image)
         if self.sfm:
             need(self.n_images >= 3, "capture", "at least 3 views for sfm", self.n_images)
+        self._validate_town(need)
+
+    def _validate_town(self, need) -> None:
+        t = self.town
+        need(t.grid >= 1, "town.grid", "a count >= 1", t.grid)
+        need(t.pitch_m > 0, "town.pitch_m", "a positive pitch in metres", t.pitch_m)
+        need(0 <= t.street_m < t.pitch_m, "town.street_m", f"a width in [0, pitch_m = {t.pitch_m:g})",
+             t.street_m)
+        lo, hi = t.footprint_m
+        room = t.pitch_m - t.street_m
+        need(0 < lo <= hi <= room, "town.footprint_m",
+             f"[low, high] with 0 < low <= high <= pitch_m - street_m = {room:g}", list(t.footprint_m))
+        lo, hi = t.height_range_m
+        need(0 < lo <= hi, "town.height_range_m", "[low, high] with 0 < low <= high",
+             list(t.height_range_m))
+        need(t.floor_m >= 1, "town.floor_m", "a floor height >= 1 metre", t.floor_m)
+        need(t.n_trees >= 0, "town.n_trees", "a count >= 0", t.n_trees)
+        need(0 <= t.glossy_fraction <= 1, "town.glossy_fraction", "a fraction in [0, 1]", t.glossy_fraction)
+        need(t.points_per_image >= 0, "town.points_per_image", "a count >= 0", t.points_per_image)
+        need(0 < t.texture_fraction <= 1, "town.texture_fraction", "a fraction in (0, 1]",
+             t.texture_fraction)
+        need(t.offpath_views >= 0, "town.offpath_views", "a count >= 0", t.offpath_views)
+        need(t.offpath_radius_m >= 0, "town.offpath_radius_m", "a radius >= 0", t.offpath_radius_m)
+        need(t.offpath_altitude_m > 0, "town.offpath_altitude_m", "a positive altitude",
+             t.offpath_altitude_m)
 
 
 # ----------------------------------------------------------------------------------- hashing, noise
@@ -256,6 +346,7 @@ class City:
     ell_r: np.ndarray                    # (E, 3) crown radii
     bld: dict[str, np.ndarray]           # per-building appearance
     tree: dict[str, np.ndarray]          # per-tree appearance
+    style: str = "city"                  # the recipe's style: picks the facade pattern
 
     @property
     def n_buildings(self) -> int:
@@ -325,13 +416,20 @@ _GLOSSY_ROOFS = np.array([[0.30, 0.36, 0.42], [0.22, 0.38, 0.34], [0.45, 0.45, 0
                           [0.42, 0.20, 0.16]])
 
 
+def _sun(recipe: Recipe) -> np.ndarray:
+    az, el = math.radians(recipe.sun_azimuth_deg), math.radians(recipe.sun_elevation_deg)
+    return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+
+
 def build_city(recipe: Recipe) -> City:
-    """The scene geometry and appearance, a deterministic function of the recipe."""
+    """The scene geometry and appearance, a deterministic function of the recipe (the town's
+    when its style is 'town')."""
+    if recipe.style == "town":
+        return build_town(recipe)
     rng = np.random.default_rng([recipe.seed, 1])
     E = recipe.extent_m
     half = E / 2
-    az, el = math.radians(recipe.sun_azimuth_deg), math.radians(recipe.sun_elevation_deg)
-    sun = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+    sun = _sun(recipe)
 
     # Roads: an irregular grid of avenues plus one diagonal, all infinite lines.
     roads = []
@@ -418,14 +516,25 @@ def build_city(recipe: Recipe) -> City:
         else:
             boxes.append((c[0], c[1], cs[0], cs[1], h[0], h[1], 0.0, height, 0, i))
 
-    # Trees: off the roads and clear of the buildings; crowns may overhang the roads.
+    ell_c, ell_r, tree = _add_trees(rng, recipe.n_trees, E, roads, placed, boxes, "n_trees", f"extent_m {E:g}")
+    b = np.array(boxes, float).reshape(-1, 10)
+    return City(extent=E, sun=sun, roads=roads, plazas=plazas, box_c=b[:, 0:2], box_cs=b[:, 2:4],
+                box_h=b[:, 4:6], box_z=b[:, 6:8], box_kind=b[:, 8].astype(np.int64),
+                box_owner=b[:, 9].astype(np.int64), ell_c=ell_c, ell_r=ell_r, bld=bld, tree=tree)
+
+
+def _add_trees(rng, n_trees: int, E: float, roads: np.ndarray, placed: list[tuple], boxes: list[tuple],
+               key: str, room: str):
+    """Trees off the roads and clear of the buildings (crowns may overhang the roads): their trunks
+    appended to ``boxes``; returns the crowns (centres, radii) and the per-tree appearance."""
+    half = E / 2
+    scale = E / 200.0
     trees = []
     tries = 0
-    while len(trees) < recipe.n_trees:
+    while len(trees) < n_trees:
         tries += 1
-        if tries > 400 * max(recipe.n_trees, 1) + 2000:
-            raise BadInput(f"n_trees: {recipe.n_trees} trees do not fit in extent_m {E:g} "
-                           f"(placed {len(trees)})")
+        if tries > 400 * max(n_trees, 1) + 2000:
+            raise BadInput(f"{key}: {n_trees} trees do not fit in {room} (placed {len(trees)})")
         rad = rng.uniform(1.8, 4.2) * max(min(scale, 1.0), 0.3)
         if trees and rng.random() < 0.45:   # clusters along streets and in parks
             p = np.array(trees[rng.integers(len(trees))][0]) + rng.normal(0, 2.5 * rad, 2)
@@ -451,10 +560,64 @@ def build_city(recipe: Recipe) -> City:
                           rng.uniform(0.04, 0.10, nt)], -1).reshape(-1, 3),
         "key": rng.integers(0, 2**31, size=max(nt, 1))[:nt].astype(np.int64),
     }
+    return ell_c, ell_r, tree
+
+
+_TOWN_WALLS = np.array([[0.62, 0.59, 0.53], [0.58, 0.58, 0.56], [0.64, 0.56, 0.46], [0.56, 0.50, 0.44],
+                        [0.59, 0.62, 0.64], [0.66, 0.62, 0.56]])
+_TOWN_GLASS = np.array([[0.030, 0.040, 0.060], [0.020, 0.030, 0.030], [0.040, 0.050, 0.080],
+                        [0.050, 0.040, 0.030]])
+
+
+def build_town(recipe: Recipe) -> City:
+    """The town (style 'town'): box buildings on a regular lattice with grid streets between,
+    in the same primitives as the city so the same ray caster and shader render it."""
+    t = recipe.town
+    rng = np.random.default_rng([recipe.seed, 5])
+    E = t.grid * t.pitch_m
+    half = E / 2
+    lines = -half + t.pitch_m * np.arange(t.grid + 1)
+    hw = t.street_m / 2
+    roads = np.array([(x, 0.0, 0.0, 1.0, hw) for x in lines] + [(0.0, y, 1.0, 0.0, hw) for y in lines])
+    placed, boxes = _town_buildings(rng, t, half)
+    nb = len(placed)
+    glossy = np.zeros(nb, bool)
+    glossy[rng.permutation(nb)[: int(round(t.glossy_fraction * nb))]] = True
+    bld = {
+        "wall": _TOWN_WALLS[rng.integers(0, len(_TOWN_WALLS), nb)] * rng.uniform(0.92, 1.08, (nb, 1)),
+        "glass": _TOWN_GLASS[rng.integers(0, len(_TOWN_GLASS), nb)],
+        "roof": np.where(glossy[:, None], _GLOSSY_ROOFS[rng.integers(0, len(_GLOSSY_ROOFS), nb)],
+                         _ROOFS[rng.integers(0, len(_ROOFS), nb)]) * rng.uniform(0.85, 1.15, (nb, 1)),
+        "floor_h": t.floor_m * rng.uniform(0.95, 1.05, nb),
+        "col_w": rng.uniform(2.4, 3.4, nb),
+        "win": np.stack([rng.uniform(0.45, 0.7, nb), rng.uniform(0.4, 0.6, nb)], -1),
+        "glossy": glossy,
+        "key": rng.integers(0, 2**31, size=nb).astype(np.int64),
+    }
+    ell_c, ell_r, tree = _add_trees(rng, t.n_trees, E, roads, placed, boxes, "town.n_trees",
+                                    f"the {t.grid}x{t.grid} town between its buildings")
     b = np.array(boxes, float).reshape(-1, 10)
-    return City(extent=E, sun=sun, roads=roads, plazas=plazas, box_c=b[:, 0:2], box_cs=b[:, 2:4],
-                box_h=b[:, 4:6], box_z=b[:, 6:8], box_kind=b[:, 8].astype(np.int64),
-                box_owner=b[:, 9].astype(np.int64), ell_c=ell_c, ell_r=ell_r, bld=bld, tree=tree)
+    return City(extent=E, sun=_sun(recipe), roads=roads, plazas=np.zeros((0, 3)), box_c=b[:, 0:2],
+                box_cs=b[:, 2:4], box_h=b[:, 4:6], box_z=b[:, 6:8], box_kind=b[:, 8].astype(np.int64),
+                box_owner=b[:, 9].astype(np.int64), ell_c=ell_c, ell_r=ell_r, bld=bld, tree=tree,
+                style="town")
+
+
+def _town_buildings(rng, t: Town, half: float) -> tuple[list[tuple], list[tuple]]:
+    """One axis-aligned box per lattice cell, its sides and height drawn per building and its
+    centre jittered within the room the streets leave (so the street walls are not one line)."""
+    lo, hi = t.footprint_m
+    hlo, hhi = t.height_range_m
+    placed, boxes = [], []
+    for i in range(t.grid):
+        for j in range(t.grid):
+            h = rng.uniform(lo, hi, 2) / 2
+            slack = np.maximum((t.pitch_m - t.street_m) / 2 - h, 0.0)
+            c = -half + t.pitch_m * (np.array([i, j]) + 0.5) + rng.uniform(-0.5, 0.5, 2) * slack
+            height = rng.uniform(hlo, hhi)
+            placed.append((c, np.array([1.0, 0.0]), h, height))
+            boxes.append((c[0], c[1], 1.0, 0.0, h[0], h[1], 0.0, height, 0, len(placed) - 1))
+    return placed, boxes
 
 
 # ----------------------------------------------------------------------------------- ray casting
@@ -757,6 +920,31 @@ def facade_albedo(city: City, seed: int, b: np.ndarray, f: np.ndarray, u: np.nda
     return np.where(window[:, None], glass, wall), window & ~blind
 
 
+def town_facade_albedo(city: City, seed: int, b: np.ndarray, f: np.ndarray, u: np.ndarray,
+                       v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The town's facades, same contract as ``facade_albedo``: a regular grid of dark windows in
+    a bright wall, one row per floor from the ground up (strong, repeatable corners for SfM), each
+    window's darkness hashed per (building, face, column, row) and the wall under multi-octave
+    grime, so the pattern is regular but no two patches are identical."""
+    bi = city.box_owner[b]
+    key = city.bld["key"][bi]
+    length = np.where(f < 2, 2 * city.box_h[b, 1], 2 * city.box_h[b, 0])
+    top = city.box_z[b, 1] - city.box_z[b, 0]
+    fh = city.bld["floor_h"][bi]
+    ncol = np.maximum(np.round(length / city.bld["col_w"][bi]), 1)
+    cw = length / ncol
+    col = np.clip(np.floor(u / cw), 0, ncol - 1)
+    row = np.floor(v / fh)
+    fu, fv = u / cw - col, v / fh - row
+    wx, wy = city.bld["win"][bi, 0], city.bld["win"][bi, 1]
+    window = (np.abs(fu - 0.5) < wx / 2) & (np.abs(fv - 0.55) < wy / 2) & (v < top - 1.0)
+    dark = hash01(seed + 201, key, b, f, col, row)
+    glass = city.bld["glass"][bi] * (0.6 + 0.8 * dark)[:, None]
+    grime = fbm2(u + (key % 1000) * 31.7, v, seed + 203, 1.5, 4)
+    wall = city.bld["wall"][bi] * (1 + 0.15 * grime)[:, None]
+    return np.where(window[:, None], glass, wall), window
+
+
 def shade(city: City, recipe: Recipe, o: np.ndarray, D: np.ndarray, t: np.ndarray, kind: np.ndarray,
           idx: np.ndarray, face: np.ndarray) -> np.ndarray:
     """Linear RGB (N, 3) of flattened rays."""
@@ -818,7 +1006,8 @@ def shade(city: City, recipe: Recipe, o: np.ndarray, D: np.ndarray, t: np.ndarra
         if side.any():
             # Facade coordinates: u along the face from one corner, v up from the box bottom.
             u = np.select([f == 0, f == 1, f == 2], [ly + hy, hy - ly, hx - lx], lx + hx)[side]
-            fa, win = facade_albedo(city, seed, b[side], f[side], u, p[side, 2] - city.box_z[b[side], 0])
+            facade = town_facade_albedo if city.style == "town" else facade_albedo
+            fa, win = facade(city, seed, b[side], f[side], u, p[side, 2] - city.box_z[b[side], 0])
             a_b[side] = fa
             gl = city.bld["glossy"][bi[side]]
             ks_b[side] = np.where(win & gl, 0.9, 0.0)
@@ -929,7 +1118,7 @@ def _inside_any(city: City, C: np.ndarray, margin: float) -> int | None:
 
 
 def make_cameras(city: City, recipe: Recipe) -> list[tuple[Camera, str]]:
-    """The capture: (camera, kind) with kind 'aerial' or 'street', aerial circles first."""
+    """The capture: (camera, kind) with kind 'aerial', 'street' or 'offpath', in that order."""
     cap = recipe.capture
     rng = np.random.default_rng([recipe.seed, 2])
     fx, fy, cx, cy = intrinsics(recipe)
@@ -973,7 +1162,51 @@ def make_cameras(city: City, recipe: Recipe) -> list[tuple[Camera, str]]:
         roll = math.radians(rng.uniform(-1, 1) * cap.roll_jitter_deg)
         cams.append((Camera(_look_at(C, C + fwd, roll), C, fx, fy, cx, cy, recipe.width, recipe.height),
                      "street"))
+    return cams + offpath_cameras(city, recipe)
+
+
+_OFFPATH_CLEAR_M = 3.0
+
+
+def offpath_cameras(city: City, recipe: Recipe) -> list[tuple[Camera, str]]:
+    """The town's eval-only views off the capture path: a ring at its own radius and altitude,
+    looking at the centre. Each view slides along the ring (never up: its altitude is what makes
+    it off-path), within 3/8 of the spacing so the views stay spread, to the spot with the most
+    room from the buildings: a view pressed against a facade would show nothing else."""
+    n = recipe.n_offpath
+    if n == 0:
+        return []
+    t = recipe.town
+    rng = np.random.default_rng([recipe.seed, 4])
+    fx, fy, cx, cy = intrinsics(recipe)
+    phase = rng.uniform(0, 2 * math.pi)
+    step = 2 * math.pi / n
+    slides = [0] + [sign * k for k in range(1, 25) for sign in (1, -1)]
+    cams = []
+    for j in range(n):
+        ring = [np.array([t.offpath_radius_m * math.cos(phase + step * (j + k / 64)),
+                          t.offpath_radius_m * math.sin(phase + step * (j + k / 64)), t.offpath_altitude_m])
+                for k in slides]
+        room = [_clearance(city, C) if _inside_any(city, C, 2.0) is None else -math.inf for C in ring]
+        best = int(np.argmax(room))
+        if room[best] < _OFFPATH_CLEAR_M:
+            raise BadInput(f"town.offpath_radius_m: no spot {_OFFPATH_CLEAR_M:g} m clear of the buildings "
+                           f"at radius {t.offpath_radius_m:g} m, altitude {t.offpath_altitude_m:g} m near azimuth "
+                           f"{math.degrees(phase + step * j) % 360:.0f} deg (change the radius or altitude)")
+        C = ring[best]
+        cams.append((Camera(_look_at(C, np.zeros(3), 0.0), C, fx, fy, cx, cy, recipe.width, recipe.height),
+                     "offpath"))
     return cams
+
+
+def _clearance(city: City, C: np.ndarray) -> float:
+    """Distance from the point C to the nearest building box (towers included, trunks not)."""
+    best = math.inf
+    for b in np.flatnonzero(city.box_kind < 2):
+        across = _rect_point_dist(city.box_c[b], city.box_cs[b], city.box_h[b], C[:2])
+        up = max(C[2] - city.box_z[b, 1], city.box_z[b, 0] - C[2], 0.0)
+        best = min(best, math.hypot(across, up))
+    return best
 
 
 # ----------------------------------------------------------------------------------------- COLMAP
@@ -984,49 +1217,77 @@ def _w2c(cam_c2w: np.ndarray) -> np.ndarray:
     return np.concatenate([R.T, (-R.T @ C)[:, None]], 1)
 
 
-def sample_points(recipe: Recipe, cams: list[Camera], depths: list[np.ndarray], images: list[np.ndarray]):
-    """Surface points from the depth maps with their tracks.
+def texture_score(image: np.ndarray) -> np.ndarray:
+    """(H, W) smaller eigenvalue of the 3x3 structure tensor of the luminance in [0, 1]
+    (Shi-Tomasi): high only where the image varies in two directions, where SfM features fire."""
+    lum = image.astype(np.float64) @ np.array([0.3, 0.59, 0.11]) / 255.0
+    gy, gx = np.gradient(lum)
+
+    def box3(a: np.ndarray) -> np.ndarray:
+        return np.lib.stride_tricks.sliding_window_view(np.pad(a, 1, mode="edge"), (3, 3)).sum((-1, -2))
+
+    a, b, c = box3(gx * gx), box3(gx * gy), box3(gy * gy)
+    return (a + c) / 2 - np.sqrt(((a - c) / 2) ** 2 + b * b)
+
+
+_MIN_TEXTURE = 1e-4   # below this (a few grey levels of corner contrast) no detector would fire
+
+
+def textured_pixels(image: np.ndarray, ok: np.ndarray, fraction: float) -> np.ndarray:
+    """(H, W) bool: in each cell of a 10 x 10 grid over the image, the ``fraction`` most textured
+    of its ``ok`` pixels, never a flat one. Ranking per cell, as feature detectors bucket their
+    responses, keeps the points spread: the ground's noise still gets its share beside the far
+    stronger window corners (ingest finds the ground plane in those points)."""
+    score = texture_score(image)
+    out = np.zeros_like(ok)
+    H, W = ok.shape
+    ch, cw = -(-H // 10), -(-W // 10)
+    for r in range(0, H, ch):
+        for c in range(0, W, cw):
+            cell = (slice(r, r + ch), slice(c, c + cw))
+            m = ok[cell]
+            if m.any():
+                cut = max(float(np.quantile(score[cell][m], 1.0 - fraction)), _MIN_TEXTURE)
+                out[cell] = m & (score[cell] >= cut)
+    return out
+
+
+def sample_points(recipe: Recipe, cams: list[Camera], depths: list[np.ndarray], images: list[np.ndarray],
+                  extent: float, n_seed: int):
+    """Surface points from the depth maps of the first ``n_seed`` views with their tracks.
 
     Returns (xyz (P, 3), rgb (P, 3) uint8, keypoints per view [(K_i, 2)], tracks [[(view, kp idx)]]).
-    A point is observed by every view that projects it inside the image, in front of the camera
-    and unoccluded (its depth agrees with that view's depth map).
+    The city seeds anywhere on its surfaces within 1.5 x its footprint, the town only on textured
+    pixels (``textured_pixels``), as an SfM model would hold them. A point is observed by every
+    view that projects it inside the image, in front of the camera and unoccluded (its depth agrees
+    with that view's depth map).
     """
     rng = np.random.default_rng([recipe.seed, 3])
-    lim = 0.75 * recipe.extent_m
+    lim = 0.75 * extent
+    town = recipe.style == "town"
+    per_view = recipe.town.points_per_image if town else recipe.points_per_image
     kps: list[list[np.ndarray]] = [[] for _ in cams]
     counts = [0] * len(cams)
     xyz_all, rgb_all, tracks = [], [], []
-    for i, (cam, depth) in enumerate(zip(cams, depths)):
-        if recipe.points_per_image == 0:
+    for i in range(n_seed):
+        if per_view == 0:
             break
+        cam, depth = cams[i], depths[i]
         H, W = depth.shape
         vv, uu = np.mgrid[0:H, 0:W]
         ray = np.stack([(uu + 0.5 - cam.cx) / cam.fx, (vv + 0.5 - cam.cy) / cam.fy, np.ones_like(uu, float)], -1)
         fin = np.isfinite(depth)
         X = cam.C + (ray * np.where(fin, depth, 0.0)[..., None].astype(np.float64)) @ cam.R.T
         ok = fin & (np.abs(X[..., 0]) <= lim) & (np.abs(X[..., 1]) <= lim)
+        if town:
+            ok = textured_pixels(images[i], ok, recipe.town.texture_fraction)
         cand = np.flatnonzero(ok.ravel())
         if not len(cand):
             continue
-        pick = np.sort(rng.choice(cand, size=min(recipe.points_per_image, len(cand)), replace=False))
+        pick = np.sort(rng.choice(cand, size=min(per_view, len(cand)), replace=False))
         Xp = X.reshape(-1, 3)[pick]
-        obs = [[] for _ in pick]
-        for j, (cj, dj) in enumerate(zip(cams, depths)):
-            if j == i:
-                uv = np.stack([uu.ravel()[pick] + 0.5, vv.ravel()[pick] + 0.5], -1).astype(np.float64)
-                good = np.ones(len(pick), bool)
-            else:
-                uv, z = cj.project(Xp)
-                good = (z > 1e-3) & np.all(np.isfinite(uv), -1)
-                good &= (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-                r = np.clip(np.floor(np.nan_to_num(uv[:, 1])).astype(np.int64), 0, H - 1)
-                c = np.clip(np.floor(np.nan_to_num(uv[:, 0])).astype(np.int64), 0, W - 1)
-                dz = dj[r, c].astype(np.float64)
-                good &= np.isfinite(dz) & (np.abs(dz - z) < 0.02 * np.abs(z) + 0.1)
-            for q in np.flatnonzero(good):
-                obs[q].append((j, counts[j]))
-                kps[j].append(uv[q])
-                counts[j] += 1
+        seed_uv = np.stack([uu.ravel()[pick] + 0.5, vv.ravel()[pick] + 0.5], -1).astype(np.float64)
+        obs = _observe(cams, depths, i, seed_uv, Xp, kps, counts)
         rgb = images[i].reshape(-1, 3)[pick]
         for q in range(len(pick)):
             xyz_all.append(Xp[q])
@@ -1038,8 +1299,40 @@ def sample_points(recipe: Recipe, cams: list[Camera], depths: list[np.ndarray], 
     return xyz, rgbs, kp_arrays, tracks
 
 
-def build_reconstruction(recipe: Recipe, cams: list[Camera], names: list[str], xyz, rgb, kps, tracks):
-    """A pycolmap.Reconstruction: one PINHOLE camera (trivial rig), one trivial frame per view."""
+def _observe(cams: list[Camera], depths: list[np.ndarray], i: int, seed_uv: np.ndarray, Xp: np.ndarray,
+             kps: list[list[np.ndarray]], counts: list[int]) -> list[list[tuple[int, int]]]:
+    """The track of each point Xp seeded at pixel centres seed_uv of view i: every view that sees
+    it, its keypoint appended to ``kps`` (and ``counts``) of that view."""
+    obs: list[list[tuple[int, int]]] = [[] for _ in Xp]
+    for j, (cj, dj) in enumerate(zip(cams, depths)):
+        H, W = dj.shape
+        if j == i:
+            uv = seed_uv
+            good = np.ones(len(Xp), bool)
+        else:
+            uv, z = cj.project(Xp)
+            good = (z > 1e-3) & np.all(np.isfinite(uv), -1)
+            good &= (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+            r = np.clip(np.floor(np.nan_to_num(uv[:, 1])).astype(np.int64), 0, H - 1)
+            c = np.clip(np.floor(np.nan_to_num(uv[:, 0])).astype(np.int64), 0, W - 1)
+            dz = dj[r, c].astype(np.float64)
+            good &= np.isfinite(dz) & (np.abs(dz - z) < 0.02 * np.abs(z) + 0.1)
+        for q in np.flatnonzero(good):
+            obs[q].append((j, counts[j]))
+            kps[j].append(uv[q])
+            counts[j] += 1
+    return obs
+
+
+def georef_offset(recipe: Recipe) -> np.ndarray | None:
+    """The float64 offset the COLMAP model's coordinates carry (None: the true frame)."""
+    return np.array(recipe.town.offset_m, np.float64) if recipe.style == "town" else None
+
+
+def build_reconstruction(recipe: Recipe, cams: list[Camera], names: list[str], xyz, rgb, kps, tracks,
+                         offset: np.ndarray | None = None):
+    """A pycolmap.Reconstruction: one PINHOLE camera (trivial rig), one trivial frame per view,
+    in coordinates shifted by ``offset`` (model = true + offset, in float64) when given."""
     import pycolmap
 
     fx, fy, cx, cy = intrinsics(recipe)
@@ -1049,6 +1342,8 @@ def build_reconstruction(recipe: Recipe, cams: list[Camera], names: list[str], x
     rec.add_camera_with_trivial_rig(camera)
     for i, (cam, name) in enumerate(zip(cams, names)):
         w2c = _w2c(cam.c2w)
+        if offset is not None:
+            w2c[:, 3] = w2c[:, 3] - w2c[:, :3] @ offset
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(w2c[:, :3]), w2c[:, 3])
         img = pycolmap.Image(name=name, keypoints=kps[i], camera_id=1, image_id=i + 1)
         rec.add_image_with_trivial_frame(img, pose)
@@ -1058,7 +1353,7 @@ def build_reconstruction(recipe: Recipe, cams: list[Camera], names: list[str], x
         tr = pycolmap.Track()
         for j, k in tracks[p]:
             tr.add_element(j + 1, k)
-        rec.add_point3D(xyz[p], tr, rgb[p])
+        rec.add_point3D(xyz[p] if offset is None else xyz[p] + offset, tr, rgb[p])
     return rec
 
 
@@ -1195,8 +1490,25 @@ def run_sfm(recipe: Recipe, image_dir: Path, names: list[str], true_c2w: dict[st
 # -------------------------------------------------------------------------------------------- run
 
 
+def recipe_json(recipe: Recipe) -> dict:
+    """The recipe as synth.json records it: a city's without ``style`` and ``town``, so the
+    city's synth.json is byte-identical to the one written before the town existed (parsing it
+    back gives the same recipe)."""
+    data = to_dict(recipe)
+    if recipe.style == "city":
+        del data["style"], data["town"]
+    return data
+
+
+def pycolmap_translation(offset: np.ndarray):
+    """The pycolmap.Sim3d that adds ``offset`` to every coordinate."""
+    import pycolmap
+
+    return pycolmap.Sim3d(1.0, pycolmap.Rotation3d(np.eye(3)), offset)
+
+
 def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt=None) -> dict:
-    """Generate the city and its capture into ``out`` (see the module docstring)."""
+    """Generate the scene and its capture into ``out`` (see the module docstring)."""
     recipe.validate()
     if inputs:
         raise BadInput(f"synth: takes no inputs, got {sorted(inputs)}")
@@ -1218,12 +1530,17 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt=None) -> dict:
         depths.append(depth)
     render_s, render_cpu_s = time.perf_counter() - t1, time.process_time() - c1
 
-    split = ["eval" if recipe.eval_every and i % recipe.eval_every == 0 else "train" for i in range(len(cams))]
+    kinds = [k for _, k in cams_k]
+    split = ["eval" if k == "offpath" or (recipe.eval_every and i % recipe.eval_every == 0) else "train"
+             for i, k in enumerate(kinds)]
     true_c2w = {n: c.c2w for n, c in zip(names, cams)}
+    offset = georef_offset(recipe)
     sfm_stats = None
     if recipe.sfm:
         with tempfile.TemporaryDirectory(prefix="synth_sfm_") as tmp:
             rec, sfm_stats = run_sfm(recipe, out / "images", names, true_c2w, Path(tmp))
+            if offset is not None:
+                rec.transform(pycolmap_translation(offset))
             write_model(rec, out / "sparse", recipe.colmap_format)
         n_points = sfm_stats["n_points3D"]
         print(f"sfm: registered {sfm_stats['registered']}/{sfm_stats['total']} views; pose error after "
@@ -1231,20 +1548,24 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt=None) -> dict:
               f"(max {sfm_stats['rot_err_deg']['max']:.3f}), translation mean "
               f"{sfm_stats['trans_err_m']['mean']:.3f} m (max {sfm_stats['trans_err_m']['max']:.3f})")
     else:
-        xyz, rgb, kps, tracks = sample_points(recipe, cams, depths, images)
-        rec = build_reconstruction(recipe, cams, names, xyz, rgb, kps, tracks)
+        xyz, rgb, kps, tracks = sample_points(recipe, cams, depths, images, city.extent,
+                                              len(cams) - recipe.n_offpath)
+        rec = build_reconstruction(recipe, cams, names, xyz, rgb, kps, tracks, offset)
         write_model(rec, out / "sparse", recipe.colmap_format)
         n_points = int(rec.num_points3D())
 
     fx, fy, cx, cy = intrinsics(recipe)
+    world_from_source = np.eye(4)
+    if offset is not None:
+        world_from_source[:3, 3] = 0.0 - offset
     meta = {
         "format": FORMAT,
         "stage_version": VERSION,
-        "recipe": to_dict(recipe),
+        "recipe": recipe_json(recipe),
         "units": "m",
         "up": [0.0, 0.0, 1.0],
         "ground_z": 0.0,
-        "world_from_source": np.eye(4).tolist(),
+        "world_from_source": world_from_source.tolist(),
         "bounds": city.bounds(),
         "sun": city.sun.tolist(),
         "camera": {"model": "PINHOLE", "width": recipe.width, "height": recipe.height,
@@ -1260,10 +1581,14 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt=None) -> dict:
     }
     if sfm_stats is not None:
         meta["sfm"] = sfm_stats
+    if recipe.style == "town":
+        meta["eval_offpath"] = [n for n, k in zip(names, kinds) if k == "offpath"]
     write_json(out / "synth.json", meta)
     metrics = {"n_images": len(cams), "n_eval": meta["eval"].__len__(), "n_points3D": n_points,
                "render_s": round(render_s, 3),
                "render_cpu_s": round(render_cpu_s, 3), "wall_s": round(time.perf_counter() - t0, 3)}
+    if recipe.style == "town":
+        metrics["n_eval_offpath"] = len(meta["eval_offpath"])
     if sfm_stats is not None:
         metrics.update({"sfm_registered": sfm_stats["registered"],
                         "sfm_rot_err_deg": sfm_stats["rot_err_deg"]["mean"],
