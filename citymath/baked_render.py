@@ -41,7 +41,7 @@ Per block (any order; the blend below fixes the order):
    distance ``Delta = t(s1) - t(s0)`` (t(s) in closed form: Moebius map within a segment).
 4. Empty-space skipping = masking: a sample is skipped (no contribution, transmittance unchanged)
    when its midpoint lies in an empty cell of any occupancy grid (``floor((z + 2) / (v_T f))``
-   clamped to the grid, f = 8..128; equivalent to checking the factor-8 grid), or in a sparse
+   clamped to the grid, f = 4..128; equivalent to checking the factor-4 grid), or in a sparse
    block whose index is 255 (empty). A viewer that jumps over an empty cell must land on the
    next lattice midpoint past the cell's exit, never re-phase the lattice.
 5. Values (de-quantization, linear filtering of q = byte / 255):
@@ -103,7 +103,9 @@ __all__ = [
 
 VIEWER_FROM_TRAINING = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
 PLANE_AXES = ((1, 2), (0, 2), (0, 1))
-OCCUPANCY_FACTORS = (8, 16, 32, 64, 128)
+# cell size of each occupancy grid in finest-grid voxels; MERF's viewer reads 8 to 128, the finest
+# (4: the trained model's own occupancy resolution at MERF's 4x-finer triplanes) is ours
+OCCUPANCY_FACTORS = (4, 8, 16, 32, 64, 128)
 # value channel order everywhere in cityweb (BakeSource, BakedBlock arrays): density, rgb, features
 CHANNELS = ("density", "r", "g", "b", "f0", "f1", "f2", "f3")
 T_FAR = 1e7

@@ -34,6 +34,17 @@ def mse_to_psnr(mse: float) -> float:
     return float("inf") if mse <= 0 else -10.0 * math.log10(mse)
 
 
+def psnr_np(pred, gt, floor: float = 1e-10) -> float:
+    """PSNR in dB of two images (numpy, any shape), each clipped to [0, 1] first; the MSE is
+    floored at ``floor`` (identical images: 100 dB, never inf).
+
+    >>> round(psnr_np(np.zeros((2, 2, 3)), np.full((2, 2, 3), 0.1)), 6)
+    20.0
+    """
+    d = (np.clip(np.asarray(pred, dtype=np.float64), 0, 1) - np.clip(np.asarray(gt, dtype=np.float64), 0, 1)) ** 2
+    return mse_to_psnr(max(float(d.mean()), floor))
+
+
 def psnr(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor | None = None) -> float:
     """PSNR in dB of images in [0, 1] (``mask`` (H, W) bool selects pixels)."""
     d = (pred.float() - gt.float()) ** 2

@@ -19,8 +19,6 @@ lod:
 refine:
   mlp_steps: 150
   steps: 100
-bake:
-  occupancy_max_rays: 131072
 store:
   url: .store
 resources:

@@ -93,6 +93,7 @@ def expand(cfg: Config, plan: Plan, done: Node, folder: Callable[[], Path]) -> l
                         {"scene": "ingest", "partition": "partition", "submodel": model},
                         res.bake, block=b["id"]))
         package_inputs[f"block:{b['id']}"] = f"bake[{b['id']}]"
+        package_inputs[f"submodel:{b['id']}"] = model  # the un-baked field: what the bake is scored against
     if joint:
         package_inputs["mlp"] = "refine"
     new.append(Node("package", "package", cfg.package, package_inputs, res.package))

@@ -779,14 +779,24 @@ def _html(table: dict) -> str:
     pkg = table["package"]
     if pkg:
         q = pkg.get("quality") or {}
-        s.append(f"<p>Package (reference renderer, the viewer's level-of-detail cut, on held-out views): baked "
-                 f"scene {_fmt(q.get('baked_psnr'))} dB, trained composite {_fmt(q.get('trained_psnr'))} dB "
-                 f"({_fmt(q.get('baked_minus_trained_db'))} dB); {_bytes((pkg.get('totals') or {}).get('bytes'))}, "
+        scale = q.get("eval_scale", 1.0)
+        at = "full resolution" if scale == 1 else f"scale {_fmt(scale)}"
+        s.append(f"<p>Package (reference renderer, the viewer's level-of-detail cut, held-out views at {at}): "
+                 f"baked scene {_fmt(q.get('baked_psnr'))} dB (quarter scale {_fmt(q.get('baked_psnr_quarter'))} dB), "
+                 f"trained composite {_fmt(q.get('trained_psnr'))} dB ({_fmt(q.get('baked_minus_trained_db'))} dB)"
+                 + (f"; off the capture path: baked {_fmt(q.get('baked_psnr_offpath'))} dB, trained "
+                    f"{_fmt(q.get('trained_psnr_offpath'))} dB" if q.get("views_offpath") else "")
+                 + f"; background pixels inside the footprint {q.get('background_px_in_footprint', 'n/a')}; "
+                 f"{_bytes((pkg.get('totals') or {}).get('bytes'))}, "
                  f"VRAM {_bytes((pkg.get('totals') or {}).get('vram_bytes'))}.</p>")
         if pkg["views"]:
-            s.append(_table(pkg["views"], [("camera", "view"), ("width", "w"), ("height", "h"), ("psnr", "baked dB"),
-                                           ("psnr_trained", "trained dB"),
-                                           ("psnr_baked_vs_trained", "baked vs trained dB")]))
+            rows = [{**v, "kind": "off-path" if v.get("offpath") else "interleaved",
+                     "psnr_quarter": (v.get("quarter") or {}).get("psnr")} for v in pkg["views"]]
+            s.append(_table(rows, [("camera", "view"), ("kind", "kind"), ("width", "w"), ("height", "h"),
+                                   ("psnr", "baked dB"), ("psnr_quarter", "baked dB (1/4)"),
+                                   ("psnr_trained", "trained dB"),
+                                   ("psnr_baked_vs_trained", "baked vs trained dB"),
+                                   ("background_px_in_footprint", "holes px")]))
     else:
         s.append(f'<p class="absent">Package (scene-level quality report): {NOT_IN_RUN}.</p>')
     s.append("<h2>Browser against reference</h2>")

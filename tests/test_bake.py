@@ -283,3 +283,74 @@ def test_occupancy_renders_start_at_the_block_interval():
     np.testing.assert_allclose(o, o_w[[0, 2]])          # the ray at y = 9 misses the prism
     np.testing.assert_allclose(t_min, [5.0, 0.0])        # from the prism's face; from the camera inside it
     assert len(c) == 2 and info["n_rays"] == 3
+
+
+# ------------------------------------------------------------------ fidelity: rays, empty space, guard
+
+class _Cam:
+    def __init__(self, w, h, x):
+        self.width, self.height, self.x = w, h, x
+
+    def rays(self):
+        o = np.zeros((self.height, self.width, 3))
+        o[..., 0] = self.x
+        d = np.zeros_like(o)
+        d[..., 2] = -1.0
+        d[..., 1] = np.arange(self.width * self.height).reshape(self.height, self.width)
+        return o, d
+
+
+def test_occupancy_rays_are_every_pixel_of_the_training_views_evenly_strided():
+    from types import SimpleNamespace
+
+    scene = SimpleNamespace(cameras=[_Cam(4, 3, 0.0), _Cam(5, 2, 1.0), _Cam(2, 2, 2.0)])
+    block = SimpleNamespace(cameras=[0, 2])  # camera 1 does not see the block
+    o, d = bake._training_rays(scene, block, max_rays=1000)
+    assert len(o) == 12 + 4 and set(o[:, 0]) == {0.0, 2.0}  # every pixel, not a mask's
+    o, d = bake._training_rays(scene, block, max_rays=5)
+    assert len(o) == 4  # stride ceil(16 / 5) = 4, its phase carried across the views
+    assert o[:, 0].tolist() == [0.0, 0.0, 0.0, 2.0] and d[:, 1].tolist() == [0.0, 4.0, 8.0, 0.0]
+
+
+class _HalfOccupied(bake.AnalyticSource):
+    """The analytic spheres, with a model occupancy that is on only where x < 0 (training frame)."""
+
+    def occupied(self, p):
+        return p[:, 0] < 0.0
+
+
+def test_the_finest_occupancy_grid_is_what_the_model_itself_occupies(tmp_path):
+    """Cells of the finest grid stay only where the model's own occupancy is on (the trained
+    renderer skips the rest); coarser grids are its max-pools. A source without an occupancy grid
+    keeps every alive cell."""
+    o, d = ring_rays()
+    grids = {}
+    for cls in (bake.AnalyticSource, _HalfOccupied):
+        out = tmp_path / cls.__name__
+        bake.bake_block(cls(S=32, T=64), out, bake.Recipe(eval_max_views=0), o_world=o, d_world=d,
+                        block_id="B0")
+        grids[cls] = bake.load_baked_block(out)
+    full, half = grids[bake.AnalyticSource].occupancy, grids[_HalfOccupied].occupancy
+    v = full[4].shape[0]
+    x_train = -(-2.0 + (np.arange(v) + 0.5) * 4.0 / v)  # viewer axis 0 is -x
+    assert full[4][x_train > 0].any() and not half[4][x_train > 0].any()
+    np.testing.assert_array_equal(half[4][x_train < 0], full[4][x_train < 0])
+    for f in (8, 16, 32, 64, 128):
+        r, g = f // 4, half[f].shape[0]
+        pad = np.zeros((g * r,) * 3, dtype=bool)
+        pad[:v, :v, :v] = half[4]
+        np.testing.assert_array_equal(half[f], pad.reshape(g, r, g, r, g, r).any(axis=(1, 3, 5)))
+    macro_half = grids[_HalfOccupied].block_indices[..., 0] >= 0
+    assert macro_half.any() and not (macro_half & ~(grids[bake.AnalyticSource].block_indices[..., 0] >= 0)).any()
+
+
+def test_a_bake_below_min_psnr_fails_naming_the_block():
+    from workers.common import QualityError
+
+    m = {"block": "L0_1_1", "psnr_baked_vs_trained": 11.5, "eval_views": 4, "alive_voxels": 10,
+         "n_macroblocks": 2}
+    with pytest.raises(QualityError, match=r"L0_1_1: baked-vs-trained PSNR 11.50 dB < bake.min_psnr 25 dB"):
+        bake.check_fidelity(m, 25.0)
+    bake.check_fidelity(m, 0.0)  # 0: never
+    bake.check_fidelity({**m, "psnr_baked_vs_trained": 28.0}, 25.0)
+    bake.check_fidelity({**m, "psnr_baked_vs_trained": None}, 25.0)  # no eval views: nothing to judge

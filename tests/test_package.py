@@ -218,3 +218,25 @@ def test_report_compares_baked_with_the_trained_composite(world, tmp_path, monke
     assert abs(q["baked_minus_trained_db"]) == pytest.approx(abs(q["baked_psnr"] - q["trained_psnr"]))
     view = json.loads((tmp_path / "out" / "report.json").read_text())["views"][0]
     assert view["psnr_baked_vs_trained"] >= 28.0
+
+
+def test_quality_reports_offpath_apart_and_the_guard_names_the_worst_view():
+    from workers.common import QualityError
+
+    def view(name, off, psnr, trained, bvt, holes):
+        return {"camera": name, "offpath": off, "psnr": psnr, "psnr_trained": trained,
+                "psnr_baked_vs_trained": bvt, "blocks": ["L0_0_0", "L1_0_0"],
+                "background_px_in_footprint": holes, "quarter": {"psnr": psnr + 1.0}}
+
+    views = [view("a", False, 20.0, 20.5, 30.0, 0), view("b", False, 22.0, 22.5, 20.0, 3),
+             view("c", True, 15.0, 16.0, 24.0, 1)]
+    q = package._quality(views, 1.0)
+    assert q["views"] == 2 and q["views_offpath"] == 1
+    assert q["baked_psnr"] == 21.0 and q["baked_psnr_quarter"] == 22.0 and q["trained_psnr"] == 21.5
+    assert q["baked_psnr_offpath"] == 15.0 and q["trained_psnr_offpath"] == 16.0
+    assert q["baked_vs_trained_psnr"] == pytest.approx(74.0 / 3) and q["background_px_in_footprint"] == 4
+    package.check_scene(q, views, 20.0)
+    with pytest.raises(QualityError, match=r"24.67 dB .* < package.min_psnr 25 dB \(worst view b: 20.00 dB, "
+                                           r"blocks L0_0_0, L1_0_0\)"):
+        package.check_scene(q, views, 25.0)
+    package.check_scene(q, views, 0.0)

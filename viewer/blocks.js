@@ -3,7 +3,7 @@
 
 import { decodePNG } from './png.js';
 
-export const OCC_FACTORS = [8, 16, 32, 64, 128];
+export const OCC_FACTORS = [4, 8, 16, 32, 64, 128];  // 4 is ours; MERF's viewer reads 8 to 128
 
 /** Join a folder URL and a file name. */
 function urlJoin(base, name) {

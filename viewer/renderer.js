@@ -3,7 +3,8 @@
 
 import { FULLSCREEN_VS, blockFragmentShader, finalFragmentShader, BLIT_FS } from './shaders.js';
 
-const OCC_ORDER = [128, 64, 32, 16, 8];  // coarse first (the shader stops at the first empty cell)
+const OCC_ORDER = [128, 64, 32, 16, 8, 4];  // coarse first (the shader stops at the first empty cell)
+const MAX_OCC = 5;  // occupancy textures the shader samples (uOcc[5])
 const T_FAR = 1e7;
 const BIG = 1e30;
 
@@ -199,12 +200,13 @@ export class Renderer {
     }
     g.occ = [];
     const finest = Math.min(...Object.keys(dec.occupancy).map(Number));
-    for (const f of OCC_ORDER) {
+    // combined grids (blocks.js combineOccupancy): the finest decides; coarser ones only speed up
+    // jumps, so those of 2^3 cells or fewer (nearly always occupied) are not even sampled, and of
+    // the rest the shader takes the MAX_OCC finest
+    const used = OCC_ORDER.filter((f) => dec.occupancy[f] && (f === finest || dec.occupancy[f].v > 2))
+      .slice(-MAX_OCC);
+    for (const f of used) {
       const o = dec.occupancy[f];
-      if (!o) continue;
-      // combined grids (blocks.js combineOccupancy): the finest decides; coarser ones only speed
-      // up jumps, so those of 2^3 cells or fewer (nearly always occupied) are not even sampled
-      if (f !== finest && o.v <= 2) continue;
       const t = this._tex3D(gl.R8UI, gl.RED_INTEGER, gl.UNSIGNED_BYTE, o.v, o.v, o.v, o.data, false);
       g.occ.push({ f, v: o.v, tex: t });
       g.textures.push(t);

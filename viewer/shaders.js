@@ -54,7 +54,7 @@ uniform sampler2DArray uPlaneFeat;   // T x T x 3, RGBA8: 4 features
 uniform sampler3D uAtlasRGBD;        // W x H x D
 uniform sampler3D uAtlasFeat;
 uniform usampler3D uIndex;           // N^3, RGB8UI, 255 = empty
-uniform usampler3D uOcc[5];          // factors 128, 64, 32, 16, 8 (coarse first)
+uniform usampler3D uOcc[5];          // the 5 finest of factors 128 .. 4 (coarse first)
 uniform ivec3 uOccSize[5];
 uniform float uOccCell[5];           // cell size in contracted units: voxel * f
 uniform int uNumOcc;

@@ -10,23 +10,29 @@ Output folder (every block is also a valid scene for MERF's own viewer; byte lay
     sparse_grid_features_NNN.png            RGBA atlas z-slices (4 features)
     plane_rgb_and_density_{0,1,2}.png       RGBA T x T (PNG column = first in-plane viewer axis)
     plane_features_{0,1,2}.png              RGBA T x T
-    occupancy_grid_{8,16,32,64,128}.png     RGBA, the same byte 0/1 in all channels, width v, height v*v
+    occupancy_grid_{4,8,...,128}.png        RGBA, the same byte 0/1 in all channels, width v, height v*v
+                                            (factor 4 is ours; MERF's viewer reads 8 to 128)
     block.json                              ours: block id, level, local frame, owned box, M, sizes
     bake_log.json                           the metrics returned by ``run`` (without the times)
 
 How (MERF's baking, GR baking.py, restated in ``shared/MERF_FORMAT.md``):
 
-* Occupancy: the block's training views (the partition's masked pixels, strided down to
-  ``occupancy_max_rays``) are rendered with the trained model; every sample with weight >
+* Occupancy: every pixel of the block's training views (strided down to ``occupancy_max_rays``;
+  not only the pixels that train the block: what a view shows of the block is baked whichever
+  block its pixel trained) is rendered with the trained model; every sample with weight >
   ``weight_threshold`` and alpha (with the viewer's step) > ``alpha_threshold`` marks the 8 voxels
   around its contracted position alive at resolution R (T, or S without triplanes). With
   ``clip_to_owned`` only voxels touching the block's owned prism stay alive: an interior block
   keeps its cell (column), an outer block its cell and the far field outward (its owned box is
-  unbounded there). Occupancy grid f = alive max-pooled by f; macroblocks = alive pooled by
+  unbounded there). Occupancy grid 4 = alive max-pooled by 4 where the model's own occupancy grid
+  is on (``occupancy_grids``), grid f = grid 4 max-pooled to f; macroblocks = alive pooled by
   (R / S) * B; triplane texels are alive where an alive voxel projects after a 25 x 25 max filter,
   dead texels are stored as raw -1e6 (byte 0 in all channels).
 * Values: ``BakeSource.grid_values`` at the 9^3 voxels of each occupied macroblock (the apron
-  repeats the neighbour's first layer), ``plane_values`` at texel centres; bytes
+  repeats the neighbour's first layer), ``plane_values`` at texel centres. With ``mask_empty``, a
+  grid voxel whose cell of the model's own occupancy grid and all 26 neighbours are empty stores
+  the lowest density: the trained renderer skips those cells, so what the field holds there would
+  show up as floaters once an occupied macroblock around them is baked. Bytes
   ``round(255 (value - vmin) / (vmax - vmin))`` = round(255 sigmoid(raw)). Atlas padding blocks are
   raw 0 (byte 128), as GR's exporter writes them.
 * Metrics: bytes on disk, estimated VRAM (texture bytes as MERF's viewer allocates them:
@@ -53,11 +59,13 @@ import torch
 
 from citymath import baked_render as br
 from citymath.contraction import uncontract, world_step
-from workers.common import (BadInput, Checkpointer, add_recipe_args, check_inputs, cli_result, describe, doc,
+from citymath.metrics import mse_to_psnr
+from workers.common import (BadInput, Checkpointer, QualityError, add_recipe_args, check_inputs, cli_result, describe, doc,
                             empty_output, load_recipe, read_json, write_json)
 
 STAGE = "bake"
-VERSION = 2  # 2: occupancy weights from the block interval's entry
+VERSION = 3  # 2: occupancy weights from the block interval's entry; 3: occupancy from every pixel
+# of the training views, the finest occupancy grid (factor 4) within the model's own occupancy
 BLOCK_FORMAT = "cityweb.baked_block/1"
 
 M = br.VIEWER_FROM_TRAINING
@@ -90,10 +98,15 @@ class Recipe:
     plane_dilation: int = doc("triplane texels stay alive within this max-filter size of an alive voxel's "
                               "projection (MERF: 25)", 25)
     occupancy_max_rays: int = doc("cap on the training rays rendered for occupancy (MERF renders every "
-                                  "training pixel; above the cap the block's masked pixels are evenly "
-                                  "strided, which leaves holes where few rays saw a surface)", 1 << 20)
-    eval_max_views: int = doc("held-out views rendered for the baked-vs-trained PSNR (0: none)", 2)
-    eval_scale: float = doc("image scale of those renders", 0.25)
+                                  "training pixel; above the cap the pixels of the block's training "
+                                  "views are evenly strided, which leaves holes in the finest "
+                                  "occupancy grid: toycity L0_1_0 33.2 dB with all 806k rays, 28.0 "
+                                  "strided to 115k)", 1 << 22)
+
+    eval_max_views: int = doc("held-out views rendered for the baked-vs-trained PSNR (0: none)", 4)
+    eval_scale: float = doc("image scale of those renders (1: the photos' full resolution)", 1.0)
+    min_psnr: float = doc("fail the bake when its baked-vs-trained PSNR on those views falls below "
+                          "this (dB): the bake lost what the field learned; 0: never", 25.0)
     step_mult: int = doc("viewer samples per voxel of the finest grid (MERF's stepMult)", 1)
     near: float = doc("near plane of the eval renders, world units", 0.2)
     background: tuple[float, float, float] = doc("background colour added after blending (MERF: white)",
@@ -101,6 +114,7 @@ class Recipe:
     range_density: tuple[float, float] = doc("value range of the density bytes", (-14.0, 14.0))
     range_features: tuple[float, float] = doc("value range of the rgb and feature bytes", (-7.0, 7.0))
     batch: int = doc("points per call of the submodel while baking (memory only)", 1 << 16)
+
     block: str | None = doc("block id (null: the submodel's model.json)", None)
 
     def validate(self) -> None:
@@ -117,6 +131,8 @@ class Recipe:
             raise BadInput(f"occupancy_max_rays: expected >= 1, got {self.occupancy_max_rays}")
         if not 0 < self.eval_scale <= 1:
             raise BadInput(f"eval_scale: expected in (0, 1], got {self.eval_scale}")
+        if not 0 <= self.min_psnr < 99:
+            raise BadInput(f"min_psnr: expected dB in [0, 99), got {self.min_psnr}")
 
 
 # --------------------------------------------------------------------------- what is baked
@@ -460,6 +476,30 @@ def occupancy_samples(source, o_local: np.ndarray, d_local: np.ndarray, t0: np.n
     return c[keep], info
 
 
+def occupancy_grids(alive: np.ndarray, resolution: int, source=None) -> dict[int, np.ndarray]:
+    """The occupancy grids by factor f (each (v, v, v) bool, v = ceil(R / f)).
+
+    The finest (factor ``OCC_FACTORS[0]``) holds the cells that contain an alive voxel and that
+    the model's own occupancy grid (``source.occupied``, if any) holds too, tested at the centres
+    of the cell's eight octants (exact for a model grid up to twice as fine). The trained renderer
+    skips the model's empty cells; without them here a baked cell would also show whatever the
+    field holds in its model-empty parts (floaters: 13 dB pooled on toycity L0_1_0). Each coarser
+    grid is the max-pool of the finest, so the grids nest."""
+    f0 = OCC_FACTORS[0]
+    fine = _pool(alive, f0, resolution)
+    if source is not None and hasattr(source, "occupied") and fine.any():
+        ijk = np.argwhere(fine)
+        cell = 4.0 / resolution * f0
+        keep = np.zeros(len(ijk), dtype=bool)
+        with torch.no_grad():
+            for octant in itertools.product((0.25, 0.75), repeat=3):
+                z = np.minimum(-2.0 + (ijk + np.asarray(octant)) * cell, 2.0 - 1e-6)
+                keep |= source.occupied(torch.as_tensor(z @ M.T, dtype=torch.float32)).cpu().numpy().astype(bool)
+        fine[tuple(ijk[~keep].T)] = False
+    cells = np.argwhere(fine) * f0  # first voxel of each kept cell
+    return {f0: fine, **{f: _pool(cells, f, resolution) for f in OCC_FACTORS[1:]}}
+
+
 # --------------------------------------------------------------------------- the bake
 
 
@@ -512,7 +552,7 @@ def bake_block(source, out: Path, recipe: Recipe, *, o_world: np.ndarray, d_worl
 
     # -- derived masks
     t0b = time.perf_counter()
-    occ = {f: _pool(alive, f, R) for f in OCC_FACTORS}
+    occ = occupancy_grids(alive, R, source)
     nb = S // B
     macro = _pool(alive // (R // S), B, S)[:nb, :nb, :nb]
     macro_ijk = np.argwhere(macro)  # C order over (b0, b1, b2)
@@ -736,70 +776,72 @@ def load_baked_block(folder: Path | str) -> br.BakedBlock:
 # --------------------------------------------------------------------------- metrics
 
 
-def _psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float | None:
-    d = (np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2
-    if mask is not None:
-        if not mask.any():
-            return None
-        d = d[mask]
-    mse = float(d.mean())
-    return 99.0 if mse <= 1e-10 else -10.0 * math.log10(mse)
+def _sq_err(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> tuple[float, int]:
+    """Sum of squared errors (over RGB, averaged per pixel) and pixel count within ``mask``."""
+    d = ((np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2).mean(-1)
+    return float(d[mask].sum()), int(mask.sum())
+
+
+def _pooled_psnr(sse: float, n: int) -> float | None:
+    """PSNR of the pixels of all views together (a view with few pixels weighs little; the mean
+    of per-view PSNRs would let one small view swing the metric by several dB). 99: identical."""
+    if n == 0:
+        return None
+    mse = sse / n
+    return 99.0 if mse <= 1e-10 else mse_to_psnr(mse)
 
 
 def eval_block(source, folder: Path, cameras: list, owned_w, settings: br.RenderSettings, recipe: Recipe) -> dict:
     """Baked vs trained on held-out views: both through ``march`` clipped to the owned prism, the
     trained field directly (with its own occupancy), the bake from its files. PSNR over the
-    pixels the block covers (either alpha > 0.01), and of each against the photo there."""
+    pixels the block covers (either alpha > 0.01) of all views pooled, and of each against the
+    photo there; ``psnr_baked_vs_trained_views`` per view."""
     baked = load_baked_block(folder)
     baked.owned = owned_w
     mlp = baked.mlp
-    ps, ps_gt_b, ps_gt_t, npx = [], [], [], 0
+    err = {"bt": [0.0, 0], "bg": [0.0, 0], "tg": [0.0, 0]}
+    per_view = []
     src_fn = source_field_fn(source, batch=recipe.batch)
     for K, c2w, w, h, img in cameras:
         rb = br.render_camera([baked], K, c2w, w, h, mlp, settings)
         rt = br.render_camera([baked], K, c2w, w, h, mlp, settings, field_fns=[src_fn])
         mask = (rb["alpha"] > 0.01) | (rt["alpha"] > 0.01)
-        npx += int(mask.sum())
-        p = _psnr(rb["rgb"], rt["rgb"], mask)
-        if p is not None:
-            ps.append(p)
+        pairs = [("bt", rb["rgb"], rt["rgb"])]
         if img is not None:
-            a, b = _psnr(rb["rgb"], img, mask), _psnr(rt["rgb"], img, mask)
-            if a is not None:
-                ps_gt_b.append(a)
-                ps_gt_t.append(b)
-    out = {"eval_views": len(cameras), "eval_pixels": npx,
-           "psnr_baked_vs_trained": float(np.mean(ps)) if ps else None}
-    if ps_gt_b:
-        out["psnr_baked_vs_gt"] = float(np.mean(ps_gt_b))
-        out["psnr_trained_vs_gt"] = float(np.mean(ps_gt_t))
+            pairs += [("bg", rb["rgb"], img), ("tg", rt["rgb"], img)]
+        for k, a, b in pairs:
+            sse, n = _sq_err(a, b, mask)
+            err[k][0] += sse
+            err[k][1] += n
+            if k == "bt":
+                per_view.append(_pooled_psnr(sse, n))
+    out = {"eval_views": len(cameras), "eval_pixels": err["bt"][1],
+           "psnr_baked_vs_trained": _pooled_psnr(*err["bt"]), "psnr_baked_vs_trained_views": per_view}
+    if err["bg"][1]:
+        out["psnr_baked_vs_gt"] = _pooled_psnr(*err["bg"])
+        out["psnr_trained_vs_gt"] = _pooled_psnr(*err["tg"])
     return out
 
 
 # --------------------------------------------------------------------------- stage
 
 
-def _training_rays(scene, part, block, max_rays: int) -> tuple[np.ndarray, np.ndarray]:
-    """World rays of the block's masked training pixels, evenly strided down to ``max_rays``."""
-    os_, ds_ = [], []
-    total = 0
-    masks = []
-    for ci in block.cameras:
-        try:
-            m = part.mask(block.id, ci)
-        except (KeyError, OSError, ValueError):
-            cam = scene.cameras[ci]
-            m = np.ones((cam.height, cam.width), dtype=bool)
-        masks.append(m)
-        total += int(m.sum())
+def _training_rays(scene, block, max_rays: int) -> tuple[np.ndarray, np.ndarray]:
+    """World rays through every pixel of the block's training views, evenly strided down to
+    ``max_rays`` (the phase carries across views, so the stride is even over all of them).
+
+    Every pixel, not only those that train the block (the partition's masks): a view shows the
+    block's content in pixels whose ray trained a neighbour, and an eval view does the same. On
+    toycity's blocks the masked pixels alone left holes: 1.3-1.6 dB lower baked-vs-trained PSNR."""
+    cams = [scene.cameras[ci] for ci in block.cameras]
+    total = sum(c.width * c.height for c in cams)
     stride = max(1, math.ceil(total / max_rays))
-    offset = 0
-    for ci, m in zip(block.cameras, masks):
-        cam = scene.cameras[ci]
+    os_, ds_, offset = [], [], 0
+    for cam in cams:
+        n = cam.width * cam.height
+        pick = np.flatnonzero((np.arange(n) + offset) % stride == 0)
+        offset = (offset + n) % stride
         o, d = cam.rays()
-        flat = np.flatnonzero(m.reshape(-1))
-        pick = flat[(np.arange(len(flat)) + offset) % stride == 0]
-        offset = (offset + len(flat)) % stride
         os_.append(o.reshape(-1, 3)[pick])
         ds_.append(d.reshape(-1, 3)[pick])
     if not os_:
@@ -842,13 +884,25 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     except KeyError as e:
         raise BadInput(f"{inputs['partition']}/partition.json: {e.args[0]}") from None
     source = SubModelSource(model, center=block.center, scale=block.scale)
-    o, d = _training_rays(scene, part, block, recipe.occupancy_max_rays)
+    o, d = _training_rays(scene, block, recipe.occupancy_max_rays)
     meta = {"cell": list(block.cell), "z_range": list(block.z_range), "parent": block.parent,
             "children": list(block.children), "ij": list(block.ij)}
     metrics = bake_block(source, Path(out), recipe, o_world=o, d_world=d, owned=block.owned, block_id=block.id,
                          level=block.level, meta=meta, eval_cameras=_eval_views(scene, block, recipe)
                          if recipe.eval_max_views > 0 else None)
+    check_fidelity(metrics, recipe.min_psnr)
     return metrics
+
+
+def check_fidelity(metrics: dict, min_psnr: float) -> None:
+    """The bake's guard: a block whose baked-vs-trained PSNR is below ``min_psnr`` lost what its
+    field learned (holes, floaters, clipped values) and fails the run, naming the block."""
+    got = metrics.get("psnr_baked_vs_trained")
+    if min_psnr > 0 and got is not None and got < min_psnr:
+        raise QualityError(
+            f"{metrics.get('block')}: baked-vs-trained PSNR {got:.2f} dB < bake.min_psnr "
+            f"{min_psnr:g} dB on {metrics.get('eval_views')} held-out views ({metrics.get('alive_voxels')} "
+            f"alive voxels, {metrics.get('n_macroblocks')} macroblocks)")
 
 
 def main(argv: list[str] | None = None) -> int:

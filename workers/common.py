@@ -31,6 +31,12 @@ class BadInput(Exception):
     """A user-facing error: one line naming the file, key or value and what was expected."""
 
 
+class QualityError(Exception):
+    """A stage's output fails one of its quality guards (a bake far worse than the field it baked):
+    one line naming the block and the numbers. Never retried (the same inputs give the same
+    output) and not bad input (nothing is rolled back: the inputs stay cached for a new recipe)."""
+
+
 _REPR = reprlib.Repr()
 _REPR.maxlevel, _REPR.maxstring, _REPR.maxother, _REPR.maxlong = 3, 60, 60, 40
 _REPR.maxlist = _REPR.maxtuple = _REPR.maxdict = _REPR.maxset = 8

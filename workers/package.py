@@ -46,7 +46,8 @@ from typing import Any
 import numpy as np
 
 from citymath import baked_render as br
-from workers.common import (BadInput, Checkpointer, add_recipe_args, check_inputs, cli_result, describe, doc,
+from citymath.metrics import psnr_np
+from workers.common import (BadInput, Checkpointer, QualityError, add_recipe_args, check_inputs, cli_result, describe, doc,
                             empty_output, load_recipe, read_json, write_json)
 
 STAGE = "package"
@@ -67,8 +68,12 @@ class Recipe:
     step_mult: int = doc("viewer samples per finest voxel (MERF's stepMult)", 1)
     background: tuple[float, float, float] = doc("background colour added after blending (MERF: white)",
                                                  (1.0, 1.0, 1.0))
-    eval_max_views: int = doc("held-out views in the quality report (0: none)", 4)
-    eval_scale: float = doc("image scale of the quality report renders", 0.25)
+    eval_max_views: int = doc("held-out views in the quality report, of each kind (interleaved with "
+                              "the capture, and off its path where the scene has such); 0: none", 4)
+    eval_scale: float = doc("image scale of the quality report's headline renders (1: the photos' "
+                            "full resolution); each view is also scored at a quarter of it", 1.0)
+    min_psnr: float = doc("fail when the packaged scene's PSNR against the un-baked fields on the "
+                          "held-out views falls below this (dB; 0: never)", 25.0)
 
     def validate(self) -> None:
         if self.handover_pixels <= 0:
@@ -79,6 +84,8 @@ class Recipe:
             raise BadInput(f"step_mult: expected >= 1, got {self.step_mult}")
         if not 0 < self.eval_scale <= 1:
             raise BadInput(f"eval_scale: expected in (0, 1], got {self.eval_scale}")
+        if not 0 <= self.min_psnr < 99:
+            raise BadInput(f"min_psnr: expected dB in [0, 99), got {self.min_psnr}")
         if any(not 0 <= c <= 1 for c in self.background):
             raise BadInput(f"background: expected colours in [0, 1], got {list(self.background)}")
 
@@ -302,45 +309,117 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
         validate_manifest(manifest, str(out / "manifest.json"))
         _, blocks = load_scene_blocks(out, manifest)
         fields = _trained_fields(inputs, manifest)
-        for cam in evals[: recipe.eval_max_views]:
-            w, h = cam.scaled_size(recipe.eval_scale)
-            sx, sy = w / cam.width, h / cam.height
-            K = np.array([[cam.fx * sx, 0, cam.cx * sx], [0, cam.fy * sy, cam.cy * sy], [0, 0, 1.0]])
+        offpath = {c.name for c in scene.eval_offpath}
+        chosen = ([c for c in evals if c.name not in offpath][: recipe.eval_max_views]
+                  + [c for c in evals if c.name in offpath][: recipe.eval_max_views])
+        for cam in chosen:
             t0 = time.perf_counter()
-            r = render_view(out, K, cam.c2w, w, h, manifest, blocks)
-            view = {"camera": cam.name, "width": w, "height": h, "blocks": r["blocks"]}
+            view = {"camera": cam.name, "offpath": cam.name in offpath,
+                    **_score_view(out, manifest, blocks, fields, cam, recipe.eval_scale, part)}
+            view["quarter"] = _score_view(out, manifest, blocks, fields, cam, recipe.eval_scale / 4, part)
             times.append(time.perf_counter() - t0)
-            gt = cam.load_image(recipe.eval_scale)
-            view["psnr"] = _psnr(r["rgb"], gt)
-            ids = [b["id"] for b in manifest["blocks"]]
-            if fields is not None and all(fields.get(b) is not None for b in r["blocks"]):
-                cut = [ids.index(b) for b in r["blocks"]]
-                mlp = scene_mlp(manifest, blocks)
-                if isinstance(mlp, list):
-                    mlp = [mlp[i] for i in cut]
-                rt = br.render_camera([blocks[i] for i in cut], K, cam.c2w, w, h, mlp, render_settings(manifest),
-                                      field_fns=[fields[b] for b in r["blocks"]])
-                view["psnr_trained"] = _psnr(rt["rgb"], gt)
-                view["psnr_baked_vs_trained"] = _psnr(r["rgb"], rt["rgb"])
             report["views"].append(view)
-        ps = [v["psnr"] for v in report["views"]]
-        manifest["quality"] = {"baked_psnr": float(np.mean(ps)), "views": len(ps), "eval_scale": recipe.eval_scale}
-        pt = [v["psnr_trained"] for v in report["views"] if "psnr_trained" in v]
-        if len(pt) == len(ps):
-            manifest["quality"]["trained_psnr"] = float(np.mean(pt))
-            manifest["quality"]["baked_minus_trained_db"] = float(np.mean(ps) - np.mean(pt))
+        manifest["quality"] = _quality(report["views"], recipe.eval_scale)
     write_manifest(out, manifest)
     write_json(out / "report.json", report)
+    q = manifest.get("quality", {})
+    check_scene(q, report["views"], recipe.min_psnr)
     return {"blocks": len(entries), "levels": len(levels), "bytes": manifest["totals"]["bytes"],
             "vram_bytes": manifest["totals"]["vram_bytes"], "deferred_mlp": dm["mode"],
-            "baked_psnr": manifest.get("quality", {}).get("baked_psnr"),
-            "trained_psnr": manifest.get("quality", {}).get("trained_psnr"), "left_out": len(left_out),
+            **{k: q.get(k) for k in ("baked_psnr", "trained_psnr", "baked_psnr_offpath",
+                                     "trained_psnr_offpath", "baked_vs_trained_psnr", "baked_psnr_quarter",
+                                     "background_px_in_footprint")},
+            "left_out": len(left_out),
             "render_s_per_view": float(np.mean(times)) if times else None, "wall_s": time.perf_counter() - t_start}
 
 
-def _psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = float(((np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2).mean())
-    return -10 * math.log10(max(mse, 1e-10))
+def check_scene(quality: dict, views: list[dict], min_psnr: float) -> None:
+    """The package's guard: a scene whose PSNR against the un-baked fields (the same rules, the same
+    LOD cut) is below ``min_psnr`` fails the run, naming its worst view and that view's blocks."""
+    got = quality.get("baked_vs_trained_psnr")
+    if min_psnr <= 0 or got is None or got >= min_psnr:
+        return
+    worst = min((v for v in views if "psnr_baked_vs_trained" in v), key=lambda v: v["psnr_baked_vs_trained"])
+    raise QualityError(
+        f"packaged scene: {got:.2f} dB against the un-baked fields < package.min_psnr {min_psnr:g} dB "
+        f"(worst view {worst['camera']}: {worst['psnr_baked_vs_trained']:.2f} dB, blocks "
+        f"{', '.join(worst['blocks'])})")
+
+
+def _score_view(folder: Path, manifest: dict, blocks: list, fields: dict | None, cam, scale: float,
+                part) -> dict:
+    """One held-out view at ``scale``: the baked scene (the viewer's LOD cut) against the photo,
+    the un-baked fields under the same rules against the photo and against the bake, and the
+    background pixels where the photo sees the ground footprint (holes)."""
+    w, h = cam.scaled_size(scale)
+    sx, sy = w / cam.width, h / cam.height
+    K = np.array([[cam.fx * sx, 0, cam.cx * sx], [0, cam.fy * sy, cam.cy * sy], [0, 0, 1.0]])
+    r = render_view(folder, K, cam.c2w, w, h, manifest, blocks)
+    gt = cam.load_image(scale)
+    view = {"width": w, "height": h, "blocks": r["blocks"], "psnr": psnr_np(r["rgb"], gt)}
+    holes = _footprint_pixels(cam, scale, part)
+    if holes is not None:
+        view["background_px_in_footprint"] = int((holes & (r["alpha"] < 0.5)).sum())
+    ids = [b["id"] for b in manifest["blocks"]]
+    if fields is not None and all(fields.get(b) is not None for b in r["blocks"]):
+        cut = [ids.index(b) for b in r["blocks"]]
+        mlp = scene_mlp(manifest, blocks)
+        if isinstance(mlp, list):
+            mlp = [mlp[i] for i in cut]
+        rt = br.render_camera([blocks[i] for i in cut], K, cam.c2w, w, h, mlp, render_settings(manifest),
+                              field_fns=[fields[b] for b in r["blocks"]])
+        view["psnr_trained"] = psnr_np(rt["rgb"], gt)
+        view["psnr_baked_vs_trained"] = psnr_np(r["rgb"], rt["rgb"])
+    return view
+
+
+def _footprint_pixels(cam, scale: float, part) -> np.ndarray | None:
+    """(H', W') bool: pixels whose photo sees a surface (finite depth) inside the ground footprint
+    of the block grid; None without a depth map."""
+    try:
+        depth = cam.load_depth()
+    except (OSError, ValueError, AttributeError):
+        return None
+    if depth is None:
+        return None
+    o, d = cam.rays(normalize=False)
+    with np.errstate(invalid="ignore"):
+        hit = o + d * np.where(np.isfinite(depth), depth, 0.0)[..., None]
+    lv = part.levels[0]  # the block grid's cells: the footprint the scene is built over
+    lo = lv.origin
+    hi = (lv.origin[0] + lv.nx * lv.cell[0], lv.origin[1] + lv.ny * lv.cell[1])
+    inside = np.isfinite(depth) & (hit[..., 0] >= lo[0]) & (hit[..., 0] <= hi[0]) \
+        & (hit[..., 1] >= lo[1]) & (hit[..., 1] <= hi[1])
+    w, h = cam.scaled_size(scale)
+    if (w, h) != (cam.width, cam.height):  # nearest-pixel-centre downsampling
+        ys = ((np.arange(h) + 0.5) * cam.height / h).astype(int)
+        xs = ((np.arange(w) + 0.5) * cam.width / w).astype(int)
+        inside = inside[np.ix_(ys, xs)]
+    return inside
+
+
+def _quality(views: list[dict], scale: float) -> dict:
+    """The scene's headline numbers: mean PSNRs over the interleaved views and, apart, over the
+    off-path ones, at ``scale``, with the quarter-scale ones beside."""
+    out: dict[str, Any] = {"eval_scale": scale, "views": sum(not v["offpath"] for v in views),
+                           "views_offpath": sum(v["offpath"] for v in views)}
+    for suffix, group in (("", [v for v in views if not v["offpath"]]),
+                          ("_offpath", [v for v in views if v["offpath"]])):
+        if not group:
+            continue
+        out[f"baked_psnr{suffix}"] = float(np.mean([v["psnr"] for v in group]))
+        out[f"baked_psnr_quarter{suffix}"] = float(np.mean([v["quarter"]["psnr"] for v in group]))
+        if all("psnr_trained" in v for v in group):
+            out[f"trained_psnr{suffix}"] = float(np.mean([v["psnr_trained"] for v in group]))
+            out[f"baked_minus_trained_db{suffix}"] = out[f"baked_psnr{suffix}"] - out[f"trained_psnr{suffix}"]
+    scored = [v["psnr_baked_vs_trained"] for v in views if "psnr_baked_vs_trained" in v]
+    if scored:
+        out["baked_vs_trained_psnr"] = float(np.mean(scored))
+    holes = [v["background_px_in_footprint"] for v in views if "background_px_in_footprint" in v]
+    if holes:
+        out["background_px_in_footprint"] = int(sum(holes))
+    return out
+
 
 
 def _trained_fields(inputs: dict, manifest: dict) -> dict | None:

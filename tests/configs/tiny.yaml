@@ -48,6 +48,9 @@ refine:
   ckpt_every: 4
 bake:
   occupancy_max_rays: 4096
+  min_psnr: 0  # a few-step model is fog the bake cannot hold; the guards have tests of their own
+package:
+  min_psnr: 0
   eval_max_views: 1
 viewer_check:
   views: 1
