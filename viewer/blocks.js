@@ -52,9 +52,10 @@ export function gpuBytes(params, occupancy) {
 
 /**
  * Fetch and decode one block folder. Returns {params, planeRGBD, planeFeat, atlasRGBD, atlasFeat,
- * index, occupancy: {f: {v, data}}, fetchedBytes, files}. `fetchFn(url) -> ArrayBuffer`.
+ * index, occupancy: {f: {v, data}}, fetchedBytes, files}. `fetchFn(url) -> ArrayBuffer`; `files`
+ * (the manifest's list, or null) tells whether the optional finest occupancy grid is there.
  */
-export async function decodeBlock(folderUrl, fetchBytes, where) {
+export async function decodeBlock(folderUrl, fetchBytes, where, files = null) {
   let fetched = 0;
   const get = async (name) => {
     const buf = await fetchBytes(urlJoin(folderUrl, name));
@@ -99,6 +100,7 @@ export async function decodeBlock(folderUrl, fetchBytes, where) {
   }
   for (const f of OCC_FACTORS) {
     const v = Math.ceil(params.R / f), name = `occupancy_grid_${f}.png`;
+    if (f === OCC_FACTORS[0] && files && !files.includes(name)) continue;  // a plain MERF block
     jobs.push(png(name, 1).then((img) => {
       expect(img, v, v * v, name);
       out.occupancy[f] = { v, data: img.data };

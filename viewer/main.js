@@ -132,7 +132,7 @@ export class Viewer {
       if (!r.ok) throw new Error(`${u}: HTTP ${r.status}`);
       return r.arrayBuffer();
     };
-    const dec = await decodeBlock(b.url, fetchBytes, `block ${b.id}`);
+    const dec = await decodeBlock(b.url, fetchBytes, `block ${b.id}`, b.files);
     reserve(gpuBytes(dec.params, dec.occupancy), dec.fetchedBytes);
     const gpu = this.renderer.uploadBlock(dec);
     return { gpu, bytes: gpu.bytes };

@@ -67,6 +67,7 @@ export function normalizeManifest(m, baseUrl) {
       url: new URL(folder.endsWith('/') ? folder : folder + '/', baseUrl).href,
       bytes: Number(first(b, ['bytes', 'disk_bytes']) ?? 0),
       vram: Number(first(b, ['vram_bytes', 'estimated_vram', 'vram', 'estimated_vram_bytes']) ?? 0),
+      files: Array.isArray(b.files) ? b.files.map(String) : null,  // null: not listed, fetch all
     });
   }
   for (const b of blocks.values()) {

@@ -756,6 +756,8 @@ def load_baked_block(folder: Path | str) -> br.BakedBlock:
     occ = {}
     for f in OCC_FACTORS:
         v = -(-R // f)
+        if f == OCC_FACTORS[0] and not (folder / f"occupancy_grid_{f}.png").exists():
+            continue  # a plain MERF block (no grid of ours): its factor-8 grid is the finest
         img = read_png(folder / f"occupancy_grid_{f}.png", 4)
         if img.shape != (v * v, v, 4):
             raise BadInput(f"{folder / f'occupancy_grid_{f}.png'}: size {img.shape[1]}x{img.shape[0]}, expected {v}x{v * v}")

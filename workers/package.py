@@ -51,7 +51,7 @@ from workers.common import (BadInput, Checkpointer, QualityError, add_recipe_arg
                             empty_output, load_recipe, read_json, write_json)
 
 STAGE = "package"
-VERSION = 1
+VERSION = 2  # 2: quality at full resolution against the un-baked fields, off-path apart, holes counted
 MANIFEST_FORMAT = "cityweb.manifest/1"
 SCHEMA_PATH = Path(__file__).resolve().parent / "schemas" / "manifest.schema.json"
 
@@ -328,7 +328,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
             "vram_bytes": manifest["totals"]["vram_bytes"], "deferred_mlp": dm["mode"],
             **{k: q.get(k) for k in ("baked_psnr", "trained_psnr", "baked_psnr_offpath",
                                      "trained_psnr_offpath", "baked_vs_trained_psnr", "baked_psnr_quarter",
-                                     "background_px_in_footprint")},
+                                     "background_px_in_footprint", "background_px_in_footprint_trained")},
             "left_out": len(left_out),
             "render_s_per_view": float(np.mean(times)) if times else None, "wall_s": time.perf_counter() - t_start}
 
@@ -370,6 +370,8 @@ def _score_view(folder: Path, manifest: dict, blocks: list, fields: dict | None,
                               field_fns=[fields[b] for b in r["blocks"]])
         view["psnr_trained"] = psnr_np(rt["rgb"], gt)
         view["psnr_baked_vs_trained"] = psnr_np(r["rgb"], rt["rgb"])
+        if holes is not None:  # holes the fields themselves have (training), not the bake
+            view["background_px_in_footprint_trained"] = int((holes & (rt["alpha"] < 0.5)).sum())
     return view
 
 
@@ -415,9 +417,10 @@ def _quality(views: list[dict], scale: float) -> dict:
     scored = [v["psnr_baked_vs_trained"] for v in views if "psnr_baked_vs_trained" in v]
     if scored:
         out["baked_vs_trained_psnr"] = float(np.mean(scored))
-    holes = [v["background_px_in_footprint"] for v in views if "background_px_in_footprint" in v]
-    if holes:
-        out["background_px_in_footprint"] = int(sum(holes))
+    for key in ("background_px_in_footprint", "background_px_in_footprint_trained"):
+        holes = [v[key] for v in views if key in v]
+        if holes:
+            out[key] = int(sum(holes))
     return out
 
 
