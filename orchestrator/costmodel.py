@@ -108,6 +108,9 @@ REFINE_RAY_BYTES = 68        # refine's RaySet: float64 origin + direction, floa
 SYNTH_S_PER_RAY = 15e-6      # the procedural city's ray caster: toycity (48 x 160x120, 2x2
                              # supersampling) took 55.1 s
 MACROBLOCK_FRACTION_AT_64 = 0.23  # occupied 8^3 macroblocks at S = 64: measured on the toycity
+# pixels of a block's training views per ray that trains it (the bake renders them all for its
+# occupancy): 806,400 / 390k on toycity's blocks, 1.89M / 0.98M on the town's
+VIEW_PIXELS_PER_BLOCK_RAY = 2.0
                                   # bake (runs/viewer-demo-hires, bake_log.json: 116 / 512);
                                   # surfaces: the fraction falls like 64 / S at higher S
 PACKAGE_FIXED_S = 30.0            # package: manifest, schema check, copying the baked folders
@@ -422,14 +425,15 @@ def refine_cost(cfg, res, blocks: list[BlockLoad], train_pixels: float, n_levels
 
 def bake_cost(cfg, res, block: BlockLoad) -> dict[str, float]:
     """One bake task (workers/bake.py): the field at the occupied macroblocks' voxels and the
-    alive triplane texels (forward only), after rendering ``occupancy_max_rays`` training rays."""
+    alive triplane texels (forward only), after rendering every pixel of the block's training views
+    (up to ``occupancy_max_rays``)."""
     r, br = cfg.train, cfg.bake
     u = _Unit(r, res)
     S = br.sparse_grid_resolution or r.grid_resolution
     T = r.triplane_resolution if br.triplane_resolution is None else br.triplane_resolution
     mb = min(1.0, MACROBLOCK_FRACTION_AT_64 * 64.0 / S)
     points = S**3 * mb * ((br.data_block_size + 1) / br.data_block_size) ** 3 + 3 * T**2
-    occ_s = br.occupancy_max_rays * u.ray_fwd()
+    occ_s = min(br.occupancy_max_rays, VIEW_PIXELS_PER_BLOCK_RAY * block.n_rays) * u.ray_fwd()
     field_s = points * u.s / 3.0
     eval_s = br.eval_max_views * 2 * 1e5 * u.ray_fwd()  # baked and trained renders at eval_scale
     P = n_parameters(r)

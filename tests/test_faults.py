@@ -202,7 +202,10 @@ def test_lost_node_mid_training_resumes_from_checkpoints(cluster, workdir):
                 if not done:
                     return None
                 steps[name] = max(done)
-            return on_worker, on_head, steps
+            # only tasks well before their end are mid training: one near it may finish before the
+            # kill lands (then it is not lost, and proves nothing)
+            on_worker = {n for n in on_worker if steps[n] < STEPS - 2 * CKPT_EVERY}
+            return (on_worker, on_head, steps) if on_worker else None
 
         on_worker, on_head, ckpt_before = wait_for(worker_tasks_checkpointed, 240,
                                                     "train tasks on both nodes with a checkpoint", proc, log)
@@ -260,8 +263,10 @@ def test_lost_driver_rerun_recomputes_nothing_finished(cluster, workdir):
                                 f"127.0.0.1:{cluster.gcs}"], capture_output=True, text=True, env=driver_env(cluster),
                                timeout=600, cwd=workdir)
         assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
-    # a changed bake recipe: bakes and package rerun, everything before them is in the store
-    cfg = fault_config(workdir, "faults-b.yaml", bake={"alpha_threshold": 0.02})
+    # a changed bake recipe: bakes and package rerun, everything before them is in the store;
+    # the package scores the scene on held-out views, so the kill lands before it is done
+    cfg = fault_config(workdir, "faults-b.yaml", bake={"alpha_threshold": 0.02},
+                       package={"eval_max_views": 2})
     log = workdir / "run2.log"
     proc = driver(cluster, cfg, log)
     try:
@@ -269,12 +274,13 @@ def test_lost_driver_rerun_recomputes_nothing_finished(cluster, workdir):
             nodes = latest_run(store).get("nodes", {})
             bakes = [n for k, n in nodes.items() if k.startswith("bake[")]
             done = [n for n in bakes if n["state"] == "done"]
-            return nodes if done and len(done) < len(bakes) else None
+            unfinished = [n for n in nodes.values() if n["state"] not in ("done", "cached")]
+            return nodes if done and unfinished else None
 
-        wait_for(some_bakes_done, 300, "one bake done, another not", proc, log)
-        killed = latest_run(store)
+        wait_for(some_bakes_done, 300, "a bake done, the run not", proc, log)
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=60)
+        killed = latest_run(store)  # what the dead driver recorded as finished
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -290,9 +296,10 @@ def test_lost_driver_rerun_recomputes_nothing_finished(cluster, workdir):
     cached = {k for k, n in rec["nodes"].items() if n["state"] == "cached"}
     computed = {k for k, n in rec["nodes"].items() if n["state"] == "done"}
     assert finished <= cached, f"recomputed finished nodes: {finished - cached}"
-    assert computed == set(rec["nodes"]) - finished
+    # a task the driver had started may still have recorded its action after the kill: cached too
+    assert computed == set(rec["nodes"]) - cached and "package" in computed
     m = re.search(r"(\d+) nodes: (\d+) computed, (\d+) cached, 0 failed", rerun.stdout)
-    assert m and int(m.group(3)) == len(finished) and int(m.group(2)) == len(computed)
+    assert m and int(m.group(3)) == len(cached) and int(m.group(2)) == len(computed)
     with open(workdir / "fault_evidence.json", "a") as f:
         f.write(json.dumps({"driver_kill": {"finished_before_kill": sorted(finished),
                                             "rerun_cached": len(cached), "rerun_computed": sorted(computed)}}))
