@@ -27,7 +27,12 @@ TINY = {
 
 
 def tiny(**over) -> synth.Recipe:
-    data = json.loads(json.dumps(TINY))
+    return _recipe(TINY, over)
+
+
+def _recipe(base: dict, over: dict) -> synth.Recipe:
+    """``base`` with ``over`` merged in (one level deep), parsed as a synth recipe."""
+    data = json.loads(json.dumps(base))
     for k, v in over.items():
         if isinstance(v, dict):
             data.setdefault(k, {}).update(v)
@@ -428,13 +433,7 @@ TOWN = {
 
 
 def town(**over) -> synth.Recipe:
-    data = json.loads(json.dumps(TOWN))
-    for k, v in over.items():
-        if isinstance(v, dict):
-            data.setdefault(k, {}).update(v)
-        else:
-            data[k] = v
-    return parse(synth.Recipe, data, "synth")
+    return _recipe(TOWN, over)
 
 
 @pytest.fixture(scope="module")
