@@ -19,11 +19,17 @@ from workers.common import BadInput
 
 
 def _store(cfg, base: Path):
+    from orchestrator import config
     from orchestrator.store import Store
 
+    return Store(config.store_location(cfg, base), shared=cfg.store.shared)
+
+
+def _store_is_new(cfg, base: Path) -> bool:
+    """A local store that does not exist yet (a run that fails on bad input removes it again)."""
     from orchestrator import config
 
-    return Store(config.store_location(cfg, base), shared=cfg.store.shared)
+    return "://" not in cfg.store.url and not Path(config.store_location(cfg, base)).exists()
 
 
 def _export_scene(store, digest: str, dest: Path) -> Path:
@@ -98,8 +104,7 @@ def cmd_run(args) -> int:
     from orchestrator import config, monitor
 
     cfg, base = config.load(args.config, store=args.store)
-    local = "://" not in cfg.store.url
-    created = local and not Path(config.store_location(cfg, base)).exists()
+    created = _store_is_new(cfg, base)
     store = _store(cfg, base)
     for old in store.close_interrupted_runs():
         print(f"closed run {old}: its driver is gone (interrupted); a rerun resumes its checkpoints")
@@ -170,7 +175,7 @@ def cmd_plan(args) -> int:
         print()
         print(costmodel.report(costmodel.predict(cfg, plan=plan, base=base)))
         return 0
-    created = "://" not in cfg.store.url and not Path(config.store_location(cfg, base)).exists()
+    created = _store_is_new(cfg, base)
     store = _store(cfg, base)
     # The record pins the prefix against a concurrent gc while it is computed. A plan is not a
     # run: the record goes when the plan ends (the prefix's actions stay cached), and a plan that
@@ -236,7 +241,9 @@ def cmd_report(args) -> int:
 
     cfg, base = config.load(args.config, store=args.store)
     store = _store(cfg, base)
-    runs = [r for r in store.list_runs() if not r["run_id"].startswith("plan-")]
+    from orchestrator.store import is_plan_record
+
+    runs = [r for r in store.list_runs() if not is_plan_record(r)]
     rec = next((r for r in runs if r["run_id"] == args.run), None) if args.run else (
         runs[-1] if runs else None)
     if rec is None:

@@ -8,7 +8,6 @@ Stage recipes are the workers' own ``Recipe`` dataclasses, so a key means the sa
 from __future__ import annotations
 
 import dataclasses
-
 import re
 from dataclasses import dataclass
 from pathlib import Path

@@ -16,6 +16,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+
 @dataclass(frozen=True)
 class Metric:
     """One custom metric of the dashboard (docs/metrics.md lists them with their exported names).
@@ -50,7 +51,7 @@ NODES = Metric("cityweb_nodes", "counter", "graph nodes finished, by outcome", (
 METRICS = (STEP, LOSS, PSNR, NODES)
 GAUGES = tuple(m for m in METRICS if m.kind == "gauge")
 
-_LIVE: dict[str, object] = {}
+_RAY_METRICS: dict[str, object] = {}
 
 
 def _ray_metrics():
@@ -62,11 +63,11 @@ def _ray_metrics():
         return None
     if not ray.is_initialized():
         return None
-    if not _LIVE:
+    if not _RAY_METRICS:
         for m in METRICS:
             cls = metrics.Gauge if m.kind == "gauge" else metrics.Counter
-            _LIVE[m.name] = cls(m.name, m.description, tag_keys=m.tags)
-    return _LIVE
+            _RAY_METRICS[m.name] = cls(m.name, m.description, tag_keys=m.tags)
+    return _RAY_METRICS
 
 
 def scrape(text: str, metric: Metric, **tags: str) -> list[float]:
@@ -99,14 +100,14 @@ def latest(record: dict) -> dict:
             if isinstance(record.get(m.field), (int, float)) and not isinstance(record[m.field], bool)}
 
 
-def publish(node: str, record: dict) -> None:
+def publish(node: str, values: dict) -> None:
+    """Set the node's gauges from ``latest(record)`` values."""
     m = _ray_metrics()
     if m is None:
         return
     for metric in GAUGES:
-        value = latest(record).get(metric.field)
-        if value is not None:
-            m[metric.name].set(value, tags={"node": node})
+        if metric.field in values:
+            m[metric.name].set(values[metric.field], tags={"node": node})
 
 
 def count_node(stage: str, outcome: str) -> None:
@@ -143,8 +144,8 @@ def watch_log(path: Path, node: str, every_s: float = 1.0, sink=None):
                 except ValueError:
                     continue
                 if isinstance(record, dict):
-                    publish(node, record)
                     new = latest(record)
+                    publish(node, new)
                     changed |= bool(new)
                     values.update(new)
             if changed and sink is not None:

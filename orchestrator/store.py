@@ -762,21 +762,18 @@ class Store:
         self._check(digest)
         if dest is None:
             final = self.cache_dir / "trees" / digest
-            tree = None
+            if final.is_dir() and (str(final), digest) not in _CHECKED_CACHE:
+                problem = _cache_problem(self.open_tree(digest), final)
+                if problem:
+                    self._drop_cache(final, problem)
             if final.is_dir():
-                if (str(final), digest) not in _CHECKED_CACHE:
-                    tree = self.open_tree(digest)
-                    problem = _cache_problem(tree, final)
-                    if problem:
-                        self._drop_cache(final, problem)
-                if final.is_dir():
-                    _CHECKED_CACHE.add((str(final), digest))
-                    try:
-                        os.utime(final)  # in use: gc's grace period for cache folders restarts
-                    except OSError:
-                        pass
-                    return final
-            tree = tree or self.open_tree(digest)
+                _CHECKED_CACHE.add((str(final), digest))
+                try:
+                    os.utime(final)  # in use: gc's grace period for cache folders restarts
+                except OSError:
+                    pass
+                return final
+            tree = self.open_tree(digest)
             # the temp folder sits beside its final name: renaming a read-only folder within one
             # parent needs no write permission on it
             build = final.parent / f".tmp-{uuid.uuid4().hex}"
@@ -822,8 +819,6 @@ class Store:
             os.rename(folder, aside)
         except OSError:
             return  # another process moved it first
-        for dirpath, _, _ in os.walk(aside):
-            os.chmod(dirpath, 0o755)
         _rmtree(aside)
         _CHECKED_CACHE.discard((str(folder), folder.name))
 
@@ -1106,6 +1101,7 @@ class Store:
             return m is not None and now - m >= grace_s  # unknown age: keep
 
         runs = self._runs(strict=True)
+        running = {r["run_id"] for r in runs if r.get("state") == "running" and not self.driver_gone(r)}
         root_runs = set(roots.runs)
         real = [r for r in runs if not is_plan_record(r)]
         if roots.keep_last > 0:
@@ -1117,18 +1113,18 @@ class Store:
         if roots.named:
             root_runs.update(self.names().values())
         if roots.in_progress:
-            root_runs.update(r["run_id"] for r in runs if r.get("state") == "running" and not self.driver_gone(r))
+            root_runs |= running
         live_keys = set(roots.keys)
         ckpt_keys = set(roots.keys)  # checkpoints only matter to stages that may still resume
         live_digests = set(roots.digests)
         for r in runs:
             if r.get("run_id") not in root_runs:
                 continue
-            running = roots.in_progress and r.get("state") == "running" and not self.driver_gone(r)
+            resumable = roots.in_progress and r["run_id"] in running
             for node in r.get("nodes", {}).values():
                 if is_digest(node.get("key")):
                     live_keys.add(node["key"])
-                    if running:
+                    if resumable:
                         ckpt_keys.add(node["key"])
                 if is_digest(node.get("outputs")):
                     live_digests.add(node["outputs"])
@@ -1196,7 +1192,6 @@ class Store:
                 report.deleted_tmp += 1
                 if not dry_run:
                     io_.remove(rel)
-        running = {r["run_id"] for r in runs if r.get("state") == "running" and not self.driver_gone(r)}
         for run_id in io_.listdir("live"):
             if run_id not in running:
                 report.deleted_live += 1

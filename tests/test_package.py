@@ -240,3 +240,29 @@ def test_quality_reports_offpath_apart_and_the_guard_names_the_worst_view():
                                            r"blocks L0_0_0, L1_0_0\)"):
         package.check_scene(q, views, 25.0)
     package.check_scene(q, views, 0.0)
+
+
+def test_footprint_pixels_are_surfaces_inside_the_block_grid():
+    from types import SimpleNamespace
+
+    class Cam:  # looking straight down from z = 10 over x in [-2, 2): one pixel per metre
+        width, height = 4, 2
+
+        def load_depth(self):
+            return np.array([[10.0, 10.0, np.inf, 10.0], [10.0, 10.0, 10.0, 10.0]], dtype=np.float32)
+
+        def rays(self, normalize=True):
+            o = np.tile([0.0, 0.0, 10.0], (2, 4, 1))
+            d = np.zeros((2, 4, 3))
+            d[..., 0] = (np.arange(4) - 1.5) / 10.0
+            d[..., 2] = -1.0
+            return o, d
+
+    part = SimpleNamespace(levels=[SimpleNamespace(origin=(-1.0, -1.0), cell=(1.0, 2.0), nx=2, ny=1)])
+    seen = package.footprint_pixels(Cam(), part)
+    # x = -1.5 and 1.5 fall outside [-1, 1]; the sky (inf) is never a surface
+    assert seen.tolist() == [[False, True, False, False], [False, True, True, False]]
+    assert package._nearest(seen, 2, 1).tolist() == [[True, False]]
+    empty = Cam()
+    empty.load_depth = lambda: None
+    assert package.footprint_pixels(empty, part) is None

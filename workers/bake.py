@@ -29,10 +29,7 @@ How (MERF's baking, GR baking.py, restated in ``shared/MERF_FORMAT.md``):
   (R / S) * B; triplane texels are alive where an alive voxel projects after a 25 x 25 max filter,
   dead texels are stored as raw -1e6 (byte 0 in all channels).
 * Values: ``BakeSource.grid_values`` at the 9^3 voxels of each occupied macroblock (the apron
-  repeats the neighbour's first layer), ``plane_values`` at texel centres. With ``mask_empty``, a
-  grid voxel whose cell of the model's own occupancy grid and all 26 neighbours are empty stores
-  the lowest density: the trained renderer skips those cells, so what the field holds there would
-  show up as floaters once an occupied macroblock around them is baked. Bytes
+  repeats the neighbour's first layer), ``plane_values`` at texel centres; bytes
   ``round(255 (value - vmin) / (vmax - vmin))`` = round(255 sigmoid(raw)). Atlas padding blocks are
   raw 0 (byte 128), as GR's exporter writes them.
 * Metrics: bytes on disk, estimated VRAM (texture bytes as MERF's viewer allocates them:
@@ -102,7 +99,6 @@ class Recipe:
                                   "views are evenly strided, which leaves holes in the finest "
                                   "occupancy grid: toycity L0_1_0 33.2 dB with all 806k rays, 28.0 "
                                   "strided to 115k)", 1 << 22)
-
     eval_max_views: int = doc("held-out views rendered for the baked-vs-trained PSNR (0: none)", 4)
     eval_scale: float = doc("image scale of those renders (1: the photos' full resolution)", 1.0)
     min_psnr: float = doc("fail the bake when its baked-vs-trained PSNR on those views falls below "
@@ -786,11 +782,9 @@ def _sq_err(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> tuple[float, int]
 
 def _pooled_psnr(sse: float, n: int) -> float | None:
     """PSNR of the pixels of all views together (a view with few pixels weighs little; the mean
-    of per-view PSNRs would let one small view swing the metric by several dB). 99: identical."""
-    if n == 0:
-        return None
-    mse = sse / n
-    return 99.0 if mse <= 1e-10 else mse_to_psnr(mse)
+    of per-view PSNRs would let one small view swing the metric by several dB). The MSE floor is
+    ``psnr_np``'s: identical renders score 100 dB."""
+    return mse_to_psnr(max(sse / n, 1e-10)) if n else None
 
 
 def eval_block(source, folder: Path, cameras: list, owned_w, settings: br.RenderSettings, recipe: Recipe) -> dict:
@@ -856,9 +850,7 @@ def _eval_views(scene, block, recipe: Recipe) -> list:
     views = []
     for ci in cams[: recipe.eval_max_views]:
         cam = scene.cameras[ci]
-        w, h = cam.scaled_size(recipe.eval_scale)
-        sx, sy = w / cam.width, h / cam.height
-        K = np.array([[cam.fx * sx, 0, cam.cx * sx], [0, cam.fy * sy, cam.cy * sy], [0, 0, 1.0]])
+        K, w, h = cam.scaled_K(recipe.eval_scale)
         try:
             img = cam.load_image(recipe.eval_scale)
         except Exception:  # noqa: BLE001 - the photo is optional for the metric

@@ -160,6 +160,13 @@ class Camera:
     def K(self) -> np.ndarray:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
+    def scaled_K(self, scale: float = 1.0) -> tuple[np.ndarray, int, int]:
+        """(K, width, height) of the image downscaled by ``scale`` (as ``scaled_size`` and
+        ``load_image(scale)`` give it): the intrinsics scaled by the exact size ratios."""
+        w, h = self.scaled_size(scale)
+        sx, sy = w / self.width, h / self.height
+        return np.array([[self.fx * sx, 0.0, self.cx * sx], [0.0, self.fy * sy, self.cy * sy], [0.0, 0.0, 1.0]]), w, h
+
     @property
     def center(self) -> np.ndarray:
         return np.asarray(self.c2w[:, 3], dtype=np.float64)
@@ -251,13 +258,13 @@ class Scene:
     def eval_offpath(self) -> list[Camera]:
         """Eval views away from the capture path (other radius or altitude): reported apart."""
         names = set(self.meta.get("eval_offpath", ()))
-        return [c for c in self.cameras if c.split == "eval" and c.name in names]
+        return [c for c in self.eval if c.name in names]
 
     @property
     def eval_interleaved(self) -> list[Camera]:
         """Eval views on the capture path, between training views."""
-        names = set(self.meta.get("eval_offpath", ()))
-        return [c for c in self.cameras if c.split == "eval" and c.name not in names]
+        off = {c.name for c in self.eval_offpath}
+        return [c for c in self.eval if c.name not in off]
 
     @classmethod
     def load(cls, folder: Path | str) -> "Scene":

@@ -274,7 +274,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
         dm = {"mode": "shared", "weights": first} if same else {"mode": "per_block", "weights": None}
 
     cams = scene.cameras
-    evals = [c for c in cams if c.split == "eval"]
+    evals = scene.eval
     default_cam = _camera_entry(evals[0] if evals else cams[0])
     manifest = {
         "format": MANIFEST_FORMAT,
@@ -310,13 +310,14 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
         _, blocks = load_scene_blocks(out, manifest)
         fields = _trained_fields(inputs, manifest)
         offpath = {c.name for c in scene.eval_offpath}
-        chosen = ([c for c in evals if c.name not in offpath][: recipe.eval_max_views]
-                  + [c for c in evals if c.name in offpath][: recipe.eval_max_views])
+        chosen = (scene.eval_interleaved[: recipe.eval_max_views]
+                  + scene.eval_offpath[: recipe.eval_max_views])
         for cam in chosen:
             t0 = time.perf_counter()
+            seen = footprint_pixels(cam, part)
             view = {"camera": cam.name, "offpath": cam.name in offpath,
-                    **_score_view(out, manifest, blocks, fields, cam, recipe.eval_scale, part)}
-            view["quarter"] = _score_view(out, manifest, blocks, fields, cam, recipe.eval_scale / 4, part)
+                    **_score_view(out, manifest, blocks, fields, cam, recipe.eval_scale, seen)}
+            view["quarter"] = _score_view(out, manifest, blocks, fields, cam, recipe.eval_scale / 4, seen)
             times.append(time.perf_counter() - t0)
             report["views"].append(view)
         manifest["quality"] = _quality(report["views"], recipe.eval_scale)
@@ -347,17 +348,15 @@ def check_scene(quality: dict, views: list[dict], min_psnr: float) -> None:
 
 
 def _score_view(folder: Path, manifest: dict, blocks: list, fields: dict | None, cam, scale: float,
-                part) -> dict:
+                seen: np.ndarray | None) -> dict:
     """One held-out view at ``scale``: the baked scene (the viewer's LOD cut) against the photo,
     the un-baked fields under the same rules against the photo and against the bake, and the
-    background pixels where the photo sees the ground footprint (holes)."""
-    w, h = cam.scaled_size(scale)
-    sx, sy = w / cam.width, h / cam.height
-    K = np.array([[cam.fx * sx, 0, cam.cx * sx], [0, cam.fy * sy, cam.cy * sy], [0, 0, 1.0]])
+    background pixels where the photo sees the footprint (``seen``, full resolution): holes."""
+    K, w, h = cam.scaled_K(scale)
     r = render_view(folder, K, cam.c2w, w, h, manifest, blocks)
     gt = cam.load_image(scale)
     view = {"width": w, "height": h, "blocks": r["blocks"], "psnr": psnr_np(r["rgb"], gt)}
-    holes = _footprint_pixels(cam, scale, part)
+    holes = None if seen is None else _nearest(seen, w, h)
     if holes is not None:
         view["background_px_in_footprint"] = int((holes & (r["alpha"] < 0.5)).sum())
     ids = [b["id"] for b in manifest["blocks"]]
@@ -375,29 +374,27 @@ def _score_view(folder: Path, manifest: dict, blocks: list, fields: dict | None,
     return view
 
 
-def _footprint_pixels(cam, scale: float, part) -> np.ndarray | None:
-    """(H', W') bool: pixels whose photo sees a surface (finite depth) inside the ground footprint
-    of the block grid; None without a depth map."""
-    try:
-        depth = cam.load_depth()
-    except (OSError, ValueError, AttributeError):
-        return None
+def footprint_pixels(cam, part) -> np.ndarray | None:
+    """(H, W) bool: pixels whose photo sees a surface (finite depth) inside the ground footprint of
+    the block grid (level 0's cells); None without a depth map."""
+    depth = cam.load_depth()
     if depth is None:
         return None
-    o, d = cam.rays(normalize=False)
-    with np.errstate(invalid="ignore"):
-        hit = o + d * np.where(np.isfinite(depth), depth, 0.0)[..., None]
-    lv = part.levels[0]  # the block grid's cells: the footprint the scene is built over
-    lo = lv.origin
-    hi = (lv.origin[0] + lv.nx * lv.cell[0], lv.origin[1] + lv.ny * lv.cell[1])
-    inside = np.isfinite(depth) & (hit[..., 0] >= lo[0]) & (hit[..., 0] <= hi[0]) \
-        & (hit[..., 1] >= lo[1]) & (hit[..., 1] <= hi[1])
-    w, h = cam.scaled_size(scale)
-    if (w, h) != (cam.width, cam.height):  # nearest-pixel-centre downsampling
-        ys = ((np.arange(h) + 0.5) * cam.height / h).astype(int)
-        xs = ((np.arange(w) + 0.5) * cam.width / w).astype(int)
-        inside = inside[np.ix_(ys, xs)]
-    return inside
+    o, d = cam.rays(normalize=False)  # z_cam = 1: the depth map's z-depth is the ray's t
+    hit = o + d * np.where(np.isfinite(depth), depth, 0.0)[..., None]
+    lv = part.levels[0]
+    x1, y1 = lv.origin[0] + lv.nx * lv.cell[0], lv.origin[1] + lv.ny * lv.cell[1]
+    return (np.isfinite(depth) & (hit[..., 0] >= lv.origin[0]) & (hit[..., 0] <= x1)
+            & (hit[..., 1] >= lv.origin[1]) & (hit[..., 1] <= y1))
+
+
+def _nearest(mask: np.ndarray, w: int, h: int) -> np.ndarray:
+    """``mask`` (H, W) at w x h, each pixel centre taking the full-resolution pixel it falls in."""
+    if mask.shape == (h, w):
+        return mask
+    ys = ((np.arange(h) + 0.5) * mask.shape[0] / h).astype(int)
+    xs = ((np.arange(w) + 0.5) * mask.shape[1] / w).astype(int)
+    return mask[np.ix_(ys, xs)]
 
 
 def _quality(views: list[dict], scale: float) -> dict:
