@@ -258,7 +258,7 @@ def main(argv=None) -> int:
     torch.set_flush_denormal(True)
     t0 = time.perf_counter()
     if not hg.load_extension():
-        print(f"error: fast path unavailable: {hg._ext_state.get('error')}", file=sys.stderr)
+        print(f"error: fast path {hg.kernel_info()}", file=sys.stderr)
         return 1
     sizes = [int(s) for s in args.sizes.split(",")]
     threads = [int(t) for t in args.threads.split(",")]

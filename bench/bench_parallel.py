@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import platform
 import shutil
@@ -171,6 +170,7 @@ def _time_to(xs: list[float], ys: list[float], target: float) -> float | None:
 def constant_colour_psnr(scene: Path, part: Path, blocks: list[str], recipe: dict) -> float:
     """PSNR of predicting each block's mean training colour on its eval pixels, pooled over the
     blocks as the training logs pool theirs: the level a model must beat to have learned anything."""
+    from citymath.metrics import mse_to_psnr
     from workers import train_block
     from workers.common import parse
 
@@ -182,7 +182,7 @@ def constant_colour_psnr(scene: Path, part: Path, blocks: list[str], recipe: dic
         for v in evals:
             se += float(((v.image[v.mask] - mean) ** 2).sum())
             n += int(v.mask.sum()) * 3
-    return -10 * math.log10(se / max(n, 1)) if n else float("nan")
+    return mse_to_psnr(se / n) if n else float("nan")
 
 
 def bench_blocks_vs_monolith(work: Path, quick: bool) -> dict:
@@ -249,7 +249,7 @@ def bench_blocks_vs_monolith(work: Path, quick: bool) -> dict:
 
 
 def plot_blocks_vs_monolith(res: dict, path: Path) -> Path:
-    plt = report._plt()
+    plt = report.pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
     agg, mc = res["blocks_curve"], res["monolith_curve"]
     for ax, m in zip(axes, ("psnr", "ssim", "lpips")):
@@ -264,7 +264,7 @@ def plot_blocks_vs_monolith(res: dict, path: Path) -> Path:
     axes[0].legend(fontsize=7)
     fig.suptitle("Block-parallel against monolithic training, held-out views", fontsize=10)
     fig.tight_layout()
-    return report._save(fig, path)
+    return report.save_figure(fig, path)
 
 
 # ------------------------------------------------------------------------- 2-4. Ray and the store
@@ -309,39 +309,20 @@ def _run_stats(rec: dict, workers: int, proc_wall: float) -> dict:
 
 
 def ray_run(cfg_path: str, prefix_only: bool = False) -> int:
-    """``python -m orchestrator run`` (orchestrator.cli.cmd_run: cache-first pass without Ray, then
-    embedded Ray and the driver) with the graph cut after train_block: the stages this benchmark
-    times. ``prefix_only``: synth, ingest and partition in-process (what ``plan`` computes)."""
-    from orchestrator import cli, config, monitor, plan as planmod
-    from orchestrator.dag import Driver
+    """``python -m orchestrator run`` (``orchestrator.cli.run_graph``: cache-first pass without Ray,
+    then embedded Ray and the driver) with the graph cut after train_block: the stages this
+    benchmark times. ``prefix_only``: synth, ingest and partition in-process (what ``plan``
+    computes)."""
+    from orchestrator import cli, config, monitor
 
     cfg, base = config.load(cfg_path)
-    store = cli._store(cfg, base)
+    store = cli.open_store(cfg, base)
     run_id = f"{'prefix' if prefix_only else 'run'}-{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
     store.begin_run(run_id, {"config": str(Path(cfg_path).resolve()), "graph": "through train_block (bench)"})
     t0 = time.time()
-
-    def driver(use_ray: bool) -> Driver:
-        plan = planmod.build(cfg, base)
-
-        def expand(node, folder):
-            new = [] if prefix_only else [n for n in planmod.expand(cfg, plan, node, folder) if n.stage == "train_block"]
-            plan.nodes[:] = [n for n in plan.nodes if n.stage in ("synth", "ingest", "partition", "train_block")]
-            return new
-
-        return Driver(plan, store, expand, run_id, use_ray=use_ray)
-
-    d = driver(False)
-    d.cached_only = not prefix_only
-    runs = d.run()
-    if not d.complete:
-        import ray
-
-        cli._connect(cfg, None)
-        try:
-            runs = driver(True).run()
-        finally:
-            ray.shutdown()
+    stages = ("synth", "ingest", "partition") + (() if prefix_only else ("train_block",))
+    runs, _, _ = cli.run_graph(cfg, base, store, run_id, use_ray=not prefix_only, stages=stages,
+                               progress=False)
     ok = all(r.state.value in ("done", "cached") for r in runs.values())
     store.finish_run(run_id, "succeeded" if ok else "failed")
     print(monitor.summary(runs, time.time() - t0))

@@ -1,11 +1,11 @@
 """Work-precision of packed volume rendering: full vs block-based, float32 vs float64.
 
-For rays through haze and a sharp surface (DESIGN section 4's setting: 7 channels = RGB + 4
+For rays through haze and a sharp surface (the setting of docs/design.md §5.1: 7 channels = RGB + 4
 features, blocks = consecutive runs of samples), times render_full and render_blocks +
 blend_blocks (forward, forward+backward) and reports, against samples per ray,
 
 * the float32 arithmetic error of each method against the same samples in float64,
-* the error of a float32 running product of (1 - alpha) (what DESIGN section 3 forbids),
+* the error of a float32 running product of (1 - alpha) (what docs/design.md §4.1 rules out),
 * the discretization error against a 16384-samples-per-ray float64 render of the same rays.
 
     python bench/bench_render.py                  # writes docs/bench_render.md

@@ -9,7 +9,7 @@ Frames
 ------
 * World: our normalized frame (z up). The manifest and our viewer use it directly.
 * Block local (training) frame: ``local = (world - center) * scale`` (float64); no rotation, so
-  directions are the same in world and local. Contraction (MERF, DESIGN section 3) maps local
+  directions are the same in world and local. Contraction (MERF, docs/design.md §3.4) maps local
   space into [-2, 2]^3 ("contracted training frame").
 * Asset (MERF viewer) frame: ``viewer = M @ training`` with ``M = [[-1,0,0],[0,0,1],[0,1,0]]``
   (:data:`VIEWER_FROM_TRAINING`, an involution that commutes with the contraction). Texture

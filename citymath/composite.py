@@ -1,4 +1,4 @@
-"""Rendering one ray batch through several submodels: block-based volume rendering (DESIGN §4).
+"""Rendering one ray batch through several submodels: block-based volume rendering (docs/design.md §5).
 
 A *cut* is a set of blocks placed in the world (:class:`Placed`: a submodel, its local frame
 ``local = (world - center) * scale`` and the ground box it owns, ``(xmin, xmax, ymin, ymax)`` with

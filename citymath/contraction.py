@@ -1,4 +1,4 @@
-"""MERF's piecewise-projective scene contraction (DESIGN section 3).
+"""MERF's piecewise-projective scene contraction (docs/design.md §3.4).
 
 All functions take (..., 3) tensors in a block's local frame (the core cell is [-1, 1] in x and
 y) and are differentiable with finite values and gradients for every finite input, including
@@ -11,14 +11,14 @@ With m = ||x||_inf:
                   = x_j / m                               if |x_j| < m, m > 1
                   = (2 - 1/|x_j|) * sign(x_j)             if |x_j| = m > 1
 
-Notes found while implementing (not stated in DESIGN):
+Notes found while implementing:
 
 * The map is continuous across the seam m = 1 but NOT across the tie set {|x_i| = |x_j| = m > 1}
   (measure zero): approaching a tie from |x_i| < m gives y_i -> 1, at the tie y_i = 2 - 1/m.
   Hence its image is not all of [-2, 2]^3 but the core cube plus six slabs
   {1 < |y_k| < 2, |y_j| <= 1}; the "corner" points with two coordinates above 1 in magnitude
-  are only reached on ties (on the diagonal |y_i| = |y_k|).  We follow DESIGN (every tied
-  component gets the max formula); MERF's reference code picks one argmax instead.
+  are only reached on ties (on the diagonal |y_i| = |y_k|).  Every tied component gets the max
+  formula here (docs/design.md §3.4); MERF's reference code picks one argmax instead.
 * The Jacobian is discontinuous across the seam (identity inside, off-diagonal terms outside).
 """
 

@@ -1,8 +1,9 @@
 """MERF's tiny deferred (view-dependence) MLP, evaluated once per pixel.
 
-Input, 34 values in MERF's order (MERF_FORMAT §2): the diffuse RGB composited with the background (3),
-the 4 accumulated specular features, the unit view direction x, y, z, then sin(2^k d) for k = 0..3
-ordered by k then component (12), then the same with cos, computed as sin(. + pi/2) (12).
+Input, 34 values in MERF's order (docs/design.md §6.4, docs/format.md §4): the diffuse RGB
+composited with the background (3), the 4 accumulated specular features, the unit view direction
+x, y, z, then sin(2^k d) for k = 0..3 ordered by k then component (12), then the same with cos,
+computed as sin(. + pi/2) (12).
 Layers 34 -> 16 ReLU -> 16 ReLU -> 3 sigmoid; the final colour is diffuse **plus** the output.
 
 ``export_weights`` writes the layers as MERF's ``scene_params.json`` keys: ``{i}_weights`` laid out

@@ -1,4 +1,4 @@
-"""The MERF submodel of one block at training time (DESIGN §5, MERF_FORMAT §1).
+"""The MERF submodel of one block at training time (docs/design.md §6, docs/format.md §2).
 
 Representation: in contracted space [-2, 2]^3 the 8 pre-activation channels (density, diffuse RGB,
 4 specular features) at a point p are
@@ -20,8 +20,8 @@ bake lattices (voxel centres -2 + (i + 1/2) 4/S, texel centres -2 + (i + 1/2) 4/
 4x the encoder cost, so off by default on CPUs).
 
 ``SubModel`` bundles the field, the per-block deferred MLP (``citymath.deferred_mlp``) and the
-occupancy grid; ``render_rays`` is the one renderer used by training, evaluation and
-``workers.train_block.load_submodel``.
+occupancy grid; ``render_rays`` is the one renderer used by training, evaluation and the later
+stages (``workers.submodel.load_submodel`` loads a trained one).
 """
 
 from __future__ import annotations

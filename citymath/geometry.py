@@ -12,9 +12,10 @@ Grid convention (``origin``, ``cell`` = (sx, sy), ``nx``, ``ny``): boundaries ar
 
 Visibility order, checked rather than trusted (tests/test_geometry.py):
 
-* DESIGN's claim holds: in a uniform grid (outer ring infinite or not) a ray from the camera
-  changes i (and j) monotonically, so |i - i_cam| + |j - j_cam| grows by 1 (2 at a corner) at
-  every crossing and sorting by it is exact for every ray of the frame (:func:`grid_order`).
+* The grid rule holds (docs/design.md §5.3): in a uniform grid (outer ring infinite or not) a
+  ray from the camera changes i (and j) monotonically, so |i - i_cam| + |j - j_cam| grows by 1
+  (2 at a corner) at every crossing and sorting by it is exact for every ray of the frame
+  (:func:`grid_order`).
   (So does sorting by centre distance for a *finite* uniform grid -- the paper's heuristic fails
   for mixed cell sizes and unbounded outer cells.)
 * The statement "for disjoint axis-aligned rectangles the can-occlude relation is acyclic from

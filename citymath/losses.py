@@ -1,4 +1,4 @@
-"""Training losses of the MERF submodel (DESIGN §5), on packed samples (nerfacc layout).
+"""Training losses of the MERF submodel (docs/design.md §6.5), on packed samples (nerfacc layout).
 
 Packed samples: flat tensors over all samples of a batch of rays, ``ray_indices`` (S,) long sorted
 ascending (the samples of a ray are contiguous and ordered front to back). All losses return scalar

@@ -3,7 +3,8 @@
 Images are float tensors (H, W, 3) in [0, 1]. A ``mask`` (H, W) bool restricts a metric to some
 pixels (a block's own pixels of an eval view):
 
-- PSNR: mean squared error over the masked pixels.
+- PSNR: mean squared error over the masked pixels, floored at ``MSE_FLOOR`` (every PSNR of the
+  project goes through :func:`mse_to_psnr`).
 - SSIM: 11x11 Gaussian window (sigma 1.5), K1 0.01, K2 0.03, data range 1, as in MERF's evaluation.
   Unmasked it is the mean of the "valid" SSIM map (the window fully inside the image, as
   tf.image.ssim); masked, the prediction outside the mask is replaced by the target, the map is
@@ -27,26 +28,38 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-__all__ = ["psnr", "mse_to_psnr", "ssim", "LPIPS", "load_lpips", "lpips_weights_path", "masked_crop"]
+__all__ = ["psnr", "psnr_np", "mse_to_psnr", "MSE_FLOOR", "ssim", "LPIPS", "load_lpips", "lpips_weights_path",
+           "masked_crop"]
+
+#: The smallest mean squared error a PSNR is computed from: identical images score 100 dB, never
+#: inf (PSNRs go into JSON logs and metrics, which hold no inf, and into means over views).
+MSE_FLOOR = 1e-10
 
 
 def mse_to_psnr(mse: float) -> float:
-    return float("inf") if mse <= 0 else -10.0 * math.log10(mse)
+    """PSNR in dB of a mean squared error of colours in [0, 1]: ``-10 log10(max(mse, MSE_FLOOR))``
+    (a NaN stays NaN).
+
+    >>> mse_to_psnr(0.01), mse_to_psnr(0.0)
+    (20.0, 100.0)
+    """
+    return -10.0 * math.log10(max(float(mse), MSE_FLOOR))
 
 
-def psnr_np(pred, gt, floor: float = 1e-10) -> float:
-    """PSNR in dB of two images (numpy, any shape), each clipped to [0, 1] first; the MSE is
-    floored at ``floor`` (identical images: 100 dB, never inf).
+def psnr_np(pred, gt) -> float:
+    """PSNR in dB of two images (numpy, any shape), each clipped to [0, 1] first, the difference in
+    float64 (:func:`mse_to_psnr`).
 
     >>> round(psnr_np(np.zeros((2, 2, 3)), np.full((2, 2, 3), 0.1)), 6)
     20.0
     """
     d = (np.clip(np.asarray(pred, dtype=np.float64), 0, 1) - np.clip(np.asarray(gt, dtype=np.float64), 0, 1)) ** 2
-    return mse_to_psnr(max(float(d.mean()), floor))
+    return mse_to_psnr(float(d.mean()))
 
 
 def psnr(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor | None = None) -> float:
-    """PSNR in dB of images in [0, 1] (``mask`` (H, W) bool selects pixels)."""
+    """PSNR in dB of images in [0, 1] (``mask`` (H, W) bool selects pixels; :func:`mse_to_psnr`:
+    identical images score 100 dB); NaN when the mask selects nothing."""
     d = (pred.float() - gt.float()) ** 2
     if mask is not None:
         d = d[mask.bool()]

@@ -7,8 +7,9 @@ straight segment in contracted space within a region, and the world parameter t 
 line parameter lambda are related by a Moebius map. Between the region breakpoints of a ray (the
 cube faces |x_j| = 1 and the planes x_i = +-x_j: 12 candidates) we therefore know the contracted
 polyline exactly (it jumps across the ties |x_i| = |x_j| > 1, where the contraction is
-discontinuous; arc length is counted within regions only); samples are placed at a constant contracted arc-length step and mapped back to
-world t in closed form:
+discontinuous; arc length is counted within regions only, and a ray lying in a tie plane keeps
+every tied component on the maximal formula, as ``contract`` does); samples are placed at a
+constant contracted arc-length step and mapped back to world t in closed form:
 
     world t = t_a + mu (t_b - t_a),  mu = lambda w_a / (lambda w_a + (1 - lambda) w_b).
 
@@ -59,12 +60,17 @@ class RaySegments:
         return RaySegments(self.t[idx], self.ca[idx], self.cb[idx], self.wa[idx], self.wb[idx], self.cum[idx])
 
 
-def _region_contract(x: torch.Tensor, j: torch.Tensor, sgn: torch.Tensor, outside: torch.Tensor):
+def _region_contract(x: torch.Tensor, j: torch.Tensor, sgn: torch.Tensor, outside: torch.Tensor,
+                     tied: torch.Tensor):
     """Contraction of points x (..., 3) with the formula of a given region: dominant axis j (...,) and
-    its sign, or the identity where not ``outside``. Returns (c, w)."""
+    its sign, or the identity where not ``outside``. ``tied`` (..., 3) holds the sign of every other
+    component that equals the maximum on the whole segment (a ray lying in a tie plane
+    |x_i| = |x_j| > 1) and 0 elsewhere: those take the maximal formula too, as in ``contract``.
+    Returns (c, w)."""
     xj = torch.gather(x, -1, j[..., None])[..., 0]
     w = (xj * sgn).clamp(min=1e-300)
     c = x / w[..., None]
+    c = torch.where(tied != 0, tied * (2.0 - 1.0 / w)[..., None], c)
     cj = sgn * (2.0 - 1.0 / w)
     c = c.scatter(-1, j[..., None], cj[..., None])
     c = torch.where(outside[..., None], c, x)
@@ -100,10 +106,12 @@ def ray_segments(origins: torch.Tensor, dirs: torch.Tensor, t_min: float | torch
         outside = mval > 1.0
         sgn = torch.sign(torch.gather(xm, -1, j[..., None])[..., 0])
         sgn = torch.where(sgn == 0, torch.ones_like(sgn), sgn)
+        # a segment whose midpoint ties lies in the tie plane throughout (crossings are breakpoints)
+        tied = torch.where((am == mval[..., None]) & outside[..., None], torch.sign(xm), torch.zeros_like(xm))
         xa = o[:, None, :] + tb[:, :-1, None] * d[:, None, :]
         xb = o[:, None, :] + tb[:, 1:, None] * d[:, None, :]
-        ca, wa = _region_contract(xa, j, sgn, outside)
-        cb, wb = _region_contract(xb, j, sgn, outside)
+        ca, wa = _region_contract(xa, j, sgn, outside, tied)
+        cb, wb = _region_contract(xb, j, sgn, outside, tied)
         seg = (cb - ca).norm(dim=-1)
         cum = torch.cat([torch.zeros_like(tb[:, :1]), torch.cumsum(seg, dim=1)], dim=1)
     return RaySegments(tb, ca, cb, wa, wb, cum)
@@ -336,7 +344,7 @@ class OccupancyGrid:
         if dilate > 0:
             m = torch.nn.functional.max_pool3d(m, 2 * dilate + 1, stride=1, padding=dilate)
         self.seed |= m.view(r, r, r) > 0
-        self._refresh()
+        self.refresh()
 
     def seed_shell(self, thickness: int = 1) -> None:
         r = self.resolution
@@ -344,9 +352,11 @@ class OccupancyGrid:
         edge = (ax < thickness) | (ax >= r - thickness)
         shell = edge[:, None, None] | edge[None, :, None] | edge[None, None, :]
         self.seed |= shell
-        self._refresh()
+        self.refresh()
 
-    def _refresh(self) -> None:
+    def refresh(self) -> None:
+        """Recompute ``occupied`` from the state: (density test | seed while ``use_seed``) & ``limit``.
+        Call it after writing ``density`` directly (``update(..., refresh=False)``, a probe)."""
         occ = self.density * self.step_world > self.threshold
         if self.use_seed:
             occ = occ | self.seed
@@ -354,6 +364,33 @@ class OccupancyGrid:
             occ = occ & self.limit
         self.occupied = occ
         self._version += 1
+
+    def set_prior(self, seed: torch.Tensor, limit: torch.Tensor | None = None) -> None:
+        """Start from a prior: ``seed`` (R^3 bool, kept as given, not copied) is occupied while the
+        seed is used (from now on), ``limit`` (R^3 bool or None) bounds the occupancy; refreshes."""
+        self.seed = seed
+        self.limit = limit
+        self.use_seed = True
+        self.refresh()
+
+    def stop_seed(self) -> None:
+        """From now on only the density test (within ``limit``) decides; refreshes."""
+        self.use_seed = False
+        self.refresh()
+
+    def set_limit(self, limit: torch.Tensor | None) -> None:
+        """Bound the occupancy by ``limit`` (R^3 bool, or None for no bound; not part of the state);
+        refreshes."""
+        self.limit = limit
+        self.refresh()
+
+    def set_occupied(self, occupied: torch.Tensor) -> None:
+        """Exactly the cells of ``occupied`` (R^3 bool, within ``limit``) from now on, whatever the
+        density (a stored occupancy: the density test is switched off); refreshes."""
+        self.seed = occupied
+        self.use_seed = True
+        self.threshold = float("inf")
+        self.refresh()
 
     def update(self, p_contracted: torch.Tensor, sigma: torch.Tensor, decay: float = 1.0,
                refresh: bool = True) -> None:
@@ -367,7 +404,7 @@ class OccupancyGrid:
                 flat.scatter_reduce_(0, self.cell_index(p_contracted), sigma.detach().float().view(-1),
                                      reduce="amax", include_self=True)
             if refresh:
-                self._refresh()
+                self.refresh()
 
     def random_points(self, n: int, generator: torch.Generator, occupied_only: bool = True) -> torch.Tensor:
         """n points uniformly in random (occupied) cells, jittered within each cell."""
@@ -401,4 +438,4 @@ class OccupancyGrid:
         self.density = sd["density"].to(self.device, torch.float32).clone()
         self.seed = sd["seed"].to(self.device).bool()
         self.use_seed = bool(int(sd["use_seed"].view(-1)[0]))
-        self._refresh()
+        self.refresh()

@@ -1,4 +1,5 @@
-"""Volume rendering on packed rays, full and block-based (DESIGN section 4), after nerfacc's volrend.
+"""Volume rendering on packed rays, full and block-based (docs/design.md §4.1, §5.1), after
+nerfacc's volrend.
 
 Packed layout: samples of all rays are concatenated, sorted by ray (and by t within a ray);
 ``ray_indices`` (S,) long gives each sample's ray, ``n_rays`` the number of rays (rays with no

@@ -1,4 +1,4 @@
-# Paper scale (DESIGN.md §5): a ~1 km² campus photographed from ~180 m in circles, its COLMAP
+# Paper scale (docs/design.md §7.4): a ~1 km² campus photographed from ~180 m in circles, its COLMAP
 # reconstruction, 24 blocks (6 x 4) trained in parallel, one GPU each, on a Ray cluster.
 #
 #   python -m orchestrator plan configs/campus.yaml     # predicted memory, time, GPUs, makespans
@@ -21,7 +21,7 @@ partition:
   min_cameras: 20
   min_block_pixels: 64.0
 train:
-  # representation (DESIGN §5: S = 512, T = 2048; hash grids of 16 levels from 16, 2^22 entries,
+  # representation (docs/design.md §7.4: S = 512, T = 2048; hash grids of 16 levels from 16, 2^22 entries,
   # 2 features; 3-layer 64-wide MLPs). The recipe ties the finest hash level to S (grid) and T
   # (planes), so the paper's separate maximum hash resolution of 8192 is not expressible here.
   grid_resolution: 512
@@ -61,7 +61,7 @@ lod:
   eval_max_views: 8
   ckpt_every: 1000
 refine:
-  # joint refinement with one shared deferred MLP. (DESIGN's global MLP of 4-6 layers of 128 is not
+  # joint refinement with one shared deferred MLP. (City-on-Web's global MLP of 4-6 layers of 128 is not
   # a recipe field yet: the shared MLP has the per-block MLP's architecture.) `plan` warns that all
   # submodels' training state on one device exceeds an 80 GB GPU at this scale.
   mlp_steps: 2000

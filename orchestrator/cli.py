@@ -18,7 +18,8 @@ from pathlib import Path
 from workers.common import BadInput
 
 
-def _store(cfg, base: Path):
+def open_store(cfg, base: Path):
+    """The store a loaded config names (``store.url`` relative to the config's folder ``base``)."""
     from orchestrator import config
     from orchestrator.store import Store
 
@@ -55,8 +56,9 @@ def _scenes_dir(store, base: Path) -> Path | None:
     return None if config.ray_job_copy(base) else base / "scenes"
 
 
-def _connect(cfg, address: str | None) -> str:
-    """Start or join Ray; returns the mode ('local' or the address joined)."""
+def connect(cfg, address: str | None) -> str:
+    """Start or join Ray (``address``, else $RAY_ADDRESS, else the config's ``ray.address``);
+    returns the mode ('local' or the address joined)."""
     import ray
 
     address = address or os.environ.get("RAY_ADDRESS") or cfg.ray.address
@@ -74,14 +76,49 @@ def _connect(cfg, address: str | None) -> str:
     return address
 
 
-def _driver(cfg, base, store, run_id, use_ray, progress=True, prior=None):
+def _driver(cfg, base, store, run_id, use_ray, progress=True, prior=None, stages=None):
     from orchestrator import monitor, plan as planmod
     from orchestrator.dag import Driver
 
     plan = planmod.build(cfg, base)
-    return plan, Driver(plan, store, lambda node, folder: planmod.expand(cfg, plan, node, folder),
-                        run_id, use_ray=use_ray,
+
+    def expand(node, folder):
+        new = planmod.expand(cfg, plan, node, folder)
+        if stages is not None:  # a cut graph: the plan keeps only the nodes that run
+            new = [n for n in new if n.stage in stages]
+            plan.nodes[:] = [n for n in plan.nodes if n.stage in stages]
+        return new
+
+    return plan, Driver(plan, store, expand, run_id, use_ray=use_ray,
                         on_change=monitor.Progress() if progress else None, prior=prior)
+
+
+def run_graph(cfg, base: Path, store, run_id: str, *, address: str | None = None,
+              use_ray: bool = True, stages: tuple[str, ...] | None = None, progress: bool = True):
+    """Drive the graph of ``cfg`` under the begun run record ``run_id``, as ``run`` does; returns
+    (the nodes' runs, the driver of the last pass, how it ran: 'cache', 'in-process' or the mode
+    of ``connect``).
+
+    A rerun whose every node is in the store needs no Ray at all: a first pass in this process
+    resolves the cache. It also checks a user's dataset (before any of it is stored), so bad
+    input fails there. Then Ray runs what is left. ``use_ray=False`` computes the misses in the
+    first pass instead; ``stages``: only the nodes of these stages run (a benchmark's cut graph).
+    """
+    _, first = _driver(cfg, base, store, run_id, use_ray=False, progress=False, stages=stages)
+    first.cached_only = use_ray
+    runs, driver, mode = first.run(), first, "cache" if use_ray else "in-process"
+    if use_ray and not first.complete:
+        import ray
+
+        mode = connect(cfg, address)
+        try:
+            store.check_shared(len([n for n in ray.nodes() if n.get("Alive")]))
+            _, driver = _driver(cfg, base, store, run_id, use_ray=True, progress=progress,
+                                prior=first, stages=stages)
+            runs = driver.run()
+        finally:
+            ray.shutdown()
+    return runs, driver, mode
 
 
 def _rollback(store, run_id, driver, created: bool) -> None:
@@ -91,7 +128,7 @@ def _rollback(store, run_id, driver, created: bool) -> None:
 
     from orchestrator.dag import discard_run
 
-    discard_run(store, run_id, driver.runs, driver._external)
+    discard_run(store, run_id, driver.runs, driver.external)
     root = Path(store.url)
     if created and store.protocol == "local" and not any(
             p.is_file() for p in root.rglob("*") if "cache" not in p.relative_to(root).parts[:1]):
@@ -105,29 +142,13 @@ def cmd_run(args) -> int:
 
     cfg, base = config.load(args.config, store=args.store)
     created = _store_is_new(cfg, base)
-    store = _store(cfg, base)
+    store = open_store(cfg, base)
     for old in store.close_interrupted_runs():
         print(f"closed run {old}: its driver is gone (interrupted); a rerun resumes its checkpoints")
     run_id = f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
     store.begin_run(run_id, {"config": str(Path(args.config).resolve()), "name": cfg.name})
     t0 = time.time()
-    # A rerun whose every node is in the store needs no Ray at all: resolve the cache first. This
-    # pass also checks a user's dataset (before any of it is stored), so bad input fails here.
-    _, first = _driver(cfg, base, store, run_id, use_ray=False, progress=False)
-    first.cached_only = True
-    runs = first.run()
-    driver = first
-    mode = "cache"
-    if not first.complete:
-        import ray
-
-        mode = _connect(cfg, args.address)
-        try:
-            store.check_shared(len([n for n in ray.nodes() if n.get("Alive")]))
-            _, driver = _driver(cfg, base, store, run_id, use_ray=True, prior=first)
-            runs = driver.run()
-        finally:
-            ray.shutdown()
+    runs, driver, mode = run_graph(cfg, base, store, run_id, address=args.address)
     bad = [r for r in runs.values() if r.bad_input]
     if bad:
         _rollback(store, run_id, driver, created)
@@ -176,7 +197,7 @@ def cmd_plan(args) -> int:
         print(costmodel.report(costmodel.predict(cfg, plan=plan, base=base)))
         return 0
     created = _store_is_new(cfg, base)
-    store = _store(cfg, base)
+    store = open_store(cfg, base)
     # The record pins the prefix against a concurrent gc while it is computed. A plan is not a
     # run: the record goes when the plan ends (the prefix's actions stay cached), and a plan that
     # fails on bad input leaves the store as it found it, like run.
@@ -217,7 +238,7 @@ def cmd_status(args) -> int:
 
     _at_least("--last", args.last, 1)
     cfg, base = config.load(args.config, store=args.store)
-    store = _store(cfg, base)
+    store = open_store(cfg, base)
     runs = store.list_runs()
     if not runs:
         print("no runs")
@@ -240,7 +261,7 @@ def cmd_report(args) -> int:
     from orchestrator import config
 
     cfg, base = config.load(args.config, store=args.store)
-    store = _store(cfg, base)
+    store = open_store(cfg, base)
     from orchestrator.store import is_plan_record
 
     runs = [r for r in store.list_runs() if not is_plan_record(r)]
@@ -259,7 +280,7 @@ def cmd_gc(args) -> int:
     from orchestrator import config
 
     cfg, base = config.load(args.config, store=args.store)
-    store = _store(cfg, base)
+    store = open_store(cfg, base)
     from orchestrator.store import Roots
 
     report = store.gc(Roots(keep_last=cfg.store.keep_runs), grace_s=args.grace_s)
@@ -273,7 +294,7 @@ def cmd_verify(args) -> int:
     if args.sample is not None:
         _at_least("--sample", args.sample, 1)
     cfg, base = config.load(args.config, store=args.store)
-    store = _store(cfg, base)
+    store = open_store(cfg, base)
     report = store.verify(sample=args.sample)
     print(f"verified {report.checked} objects ({report.bytes} bytes) in {store.url}: "
           f"{len(report.bad)} corrupt, quarantined; {len(report.broken_actions or [])} broken actions")

@@ -1,7 +1,7 @@
 """What a run will cost before it runs: memory, time and GPUs per stage, and the makespan on N GPUs.
 
-DESIGN.md §13: ``plan`` on configs/campus.yaml must predict per stage the memory, time and GPU count,
-and a scheduling simulation must give the makespan on N GPUs for 24 blocks. Nothing here runs a
+docs/design.md §10.5: ``plan`` on configs/campus.yaml predicts per stage the memory, time and GPU count,
+and a scheduling simulation gives the makespan on N GPUs for its 24 blocks. Nothing here runs a
 stage; the prediction is a function of
 
 * the config: the stage recipes (train: architecture, rays per batch, steps, evaluation and
@@ -49,6 +49,8 @@ import math
 import os
 from dataclasses import dataclass, field
 from typing import Any, Iterable
+
+from orchestrator import plan as planmod
 
 GB = 1e9
 GIB = 2.0**30
@@ -104,7 +106,7 @@ PRISM_TEST_S = 0.22e-6       # partition: one pixel ray against one block prism,
                              # measured: toycity 2x2 (+1 coarse block) over 0.92 MP in 1.0 s
 EVAL_PIXELS_FRACTION = 0.25  # share of an eval view's pixels that belong to the block
 
-REFINE_RAY_BYTES = 68        # refine's RaySet: float64 origin + direction, float32 rgb, float64 near
+REFINE_RAY_BYTES = 68        # workers.rays.RaySet: float64 origin + direction, float32 rgb, float64 near
 SYNTH_S_PER_RAY = 15e-6      # the procedural city's ray caster: toycity (48 x 160x120, 2x2
                              # supersampling) took 55.1 s
 MACROBLOCK_FRACTION_AT_64 = 0.23  # occupied 8^3 macroblocks at S = 64: measured on the toycity
@@ -123,7 +125,7 @@ GPU_MEMORY_GB = 80.0              # A100 / H100 80 GB (the deploy/ worker groups
 
 @dataclass(frozen=True)
 class Capture:
-    """The capture, when the dataset is not there to be measured (DESIGN §1: 'a few thousand
+    """The capture, when the dataset is not there to be measured (docs/design.md §1: 'a few thousand
     aerial photos' of a ~1 km² campus, from ~180 m, in circles)."""
 
     n_images: int = 3000
@@ -271,14 +273,12 @@ def graph_nodes(cfg, blocks: list[BlockLoad], base=None):
     import tempfile
     from pathlib import Path
 
-    from orchestrator import plan as planmod
-
     plan = planmod.build(cfg, Path(base or "."))
     part = {"format": "cityweb.partition/1", "left_out": [], "blocks": [
         {"id": b.id, "level": b.level, "children": list(b.children), "n_rays": b.n_rays} for b in blocks]}
     with tempfile.TemporaryDirectory(prefix="cityweb-plan-") as tmp:
         (Path(tmp) / "partition.json").write_text(json.dumps(part))
-        planmod.expand(cfg, plan, plan.node("partition"), lambda: Path(tmp))
+        planmod.expand(cfg, plan, plan.node(planmod.node_name(planmod.PARTITION)), lambda: Path(tmp))
     return plan
 
 
@@ -321,7 +321,7 @@ class Prediction:
         return next(s for s in self.stages if s.stage == name)
 
 
-CPU_STAGES = frozenset({"synth", "ingest", "partition", "package", "viewer_check"})
+CPU_STAGES = frozenset({planmod.SYNTH, planmod.INGEST, planmod.PARTITION, planmod.PACKAGE, planmod.VIEWER_CHECK})
 
 
 def gpu_gathers_per_s() -> float:
@@ -396,7 +396,7 @@ def distill_cost(cfg, res, block: BlockLoad, n_children: int) -> dict[str, float
     act = (lr.rays_per_batch * u.kept + pts) * activation_bytes_per_sample(r) * ALLOCATOR_FACTOR
     pool = min(lr.target_pool, block.n_rays) * 44.0  # cached targets: rgb, diffuse, features, opacity
     work = 16.0 * P + n_children * 4.0 * P + act + pool + lr.rays_per_batch * u.kept * transient_bytes_per_sample(r)
-    # the coarse block's rays stay on the host (refine's RaySet, 68 bytes a ray); batches move
+    # the coarse block's rays stay on the host (a workers.rays.RaySet, 68 bytes a ray); batches move
     host = block.n_rays * REFINE_RAY_BYTES + (n_children + 3) * 4.0 * P + HOST_RUNTIME_GB * GB
     return {"seconds": pool_s + lr.steps * step_s + ckpt_s + setup_s, "device_bytes": _dev(work, u.gpu) if u.gpu
             else 0.0, "host_bytes": host + (0.0 if u.gpu else work), "rays_host": block.n_rays * REFINE_RAY_BYTES}
@@ -459,8 +459,43 @@ def predict(cfg, blocks: list[BlockLoad] | None = None, capture: Capture | None 
         n_eval_views = n_eval_views or math.ceil(capture.n_images / capture.eval_every)
         image_size = image_size or (capture.width, capture.height)
     n_eval_views = n_eval_views or 1
-    w, h = image_size or (capture.width, capture.height)
+    image_size = image_size or (capture.width, capture.height)
     plan = plan or graph_nodes(cfg, blocks, base)
+    wl = _workload(cfg, blocks, capture, from_grid, n_eval_views, image_size)
+    tasks = [_task(wl, node) for node in plan.nodes]
+    stages, warnings = _stage_costs(tasks, cfg.resources, wl.notes_by_stage)
+    refine_out = [x["reason"] for x in plan.left_out if x.get("what") == planmod.REFINE]
+    if refine_out:
+        notes.append(f"{planmod.REFINE} left out: {refine_out[0]}")
+    return Prediction(stages, tasks, wl.device, notes, warnings, _constants(cfg, wl.big))
+
+
+@dataclass
+class _Workload:
+    """What the cost of every node is computed from (predict's first phase): the blocks, the pixels
+    of the capture, the image size, and the train_block cost of every level-0 block."""
+
+    cfg: Any
+    blocks: list[BlockLoad]
+    by_id: dict[str, BlockLoad]
+    n_levels: int
+    n_eval_views: int
+    w: int
+    h: int
+    train_px: float
+    all_px: float
+    n_img: int
+    image_bytes: float
+    device: str                          # "gpu" when train_block runs on GPUs, else "cpu"
+    train: dict[str, dict[str, float]]   # level-0 block id -> train_cost
+    big: dict[str, float]                # the longest train_cost: the stage's note and constants
+    memo: dict[tuple, dict[str, float]]  # see _memo
+    notes_by_stage: dict[str, Any] = field(default_factory=dict)
+
+
+def _workload(cfg, blocks: list[BlockLoad], capture: Capture, from_grid: bool, n_eval_views: int,
+              image_size: tuple[int, int]) -> _Workload:
+    w, h = image_size
     res = cfg.resources
     by_id = {b.id: b for b in blocks}
     l0 = [b for b in blocks if b.level == 0]
@@ -476,82 +511,121 @@ def predict(cfg, blocks: list[BlockLoad] | None = None, capture: Capture | None 
     n_img = max(1, round(all_px / (w * h)))
     image_bytes = all_px * IMAGE_BYTES_PER_PIXEL
     device = "gpu" if res.train_block.num_gpus > 0 else "cpu"
-    warnings: list[str] = []
-    tasks: list[Task] = []
-    notes_by_stage: dict[str, str] = {}
     memo: dict[tuple, dict[str, float]] = {}
     train = {b.id: _memo(memo, ("train", b.n_rays), train_cost, cfg.train, res.train_block, b.n_rays,
                          n_eval_views, w, h) for b in l0}
     big = max(train.values(), key=lambda c: c["seconds"])
+    return _Workload(cfg, blocks, by_id, n_levels, n_eval_views, w, h, train_px, all_px, n_img, image_bytes,
+                     device, train, big, memo)
 
-    for node in plan.nodes:
-        st, rs = node.stage, node.resources
-        deps = tuple(sorted({_source(v) for v in node.inputs.values()}))
-        host = dev = 0.0
-        if st == "synth":
-            sr = cfg.source.synth
-            n = sr.capture.circles * sr.capture.images_per_circle + sr.capture.street_views
-            secs = n * sr.width * sr.height * sr.supersample**2 * SYNTH_S_PER_RAY
-            host = HOST_RUNTIME_GB * GB
-        elif st == "ingest":
-            secs = all_px / DECODE_PIXELS_PER_S + 2 * image_bytes / STORE_BYTES_PER_S + 0.01 * n_img
-            host = HOST_RUNTIME_GB * GB + w * h * 4 * 4 * 2
-            notes_by_stage[st] = (f"{n_img} images: decode + validate at {DECODE_PIXELS_PER_S / 1e6:.0f} MP/s, "
-                                  f"source and scene trees ({image_bytes / GB:.1f} GB each) into the store; "
-                                  "one process")
-        elif st == "partition":
-            secs = all_px * len(blocks) * PRISM_TEST_S + all_px / 8 / STORE_BYTES_PER_S
-            host = (HOST_RUNTIME_GB + 2.0) * GB
-            notes_by_stage[st] = (f"every pixel's ray against {len(blocks)} block prisms at "
-                                  f"{PRISM_TEST_S * 1e6:.2f} us (numpy: one core, more CPUs do not help)")
-        elif st == "train_block":
-            c = train[node.block]
-            secs, host, dev = c["seconds"], c["host_bytes"], c["device_bytes"]
-            notes_by_stage[st] = (
-                f"{big['params'] / 1e6:.0f}M params; state {big['state'] / GB:.1f} GB, rays {big['rays'] / GB:.1f} GB, "
-                f"activations {big['activations'] / GB:.1f} GB (+{big['transient'] / GB:.1f} transient); "
-                f"{big['kept']:.0f} kept + {big['cand']:.0f} candidate samples/ray; train {_hours(big['train_s'])}, "
-                f"eval {_hours(big['eval_s'])}, {big['n_ckpt']} checkpoints of {big['ckpt_bytes'] / GB:.1f} GB "
-                f"{_hours(big['ckpt_s'])}, setup {_hours(big['setup_s'])}")
-        elif st == "lod_distill":
-            b = by_id[node.block]
-            c = _memo(memo, (st, rs, b.n_rays, len(b.children)), distill_cost, cfg, rs, b, len(b.children))
-            secs, host, dev = c["seconds"], c["host_bytes"], c["device_bytes"]
-            prev = notes_by_stage.get(st, (0.0, ""))
-            if c["rays_host"] >= prev[0]:
-                notes_by_stage[st] = (c["rays_host"], f"{cfg.lod.steps} steps of {cfg.lod.rays_per_batch} rays + "
-                                      f"{cfg.lod.points_per_batch + cfg.lod.random_points} field points against "
-                                      f"the frozen children; the largest coarse block ({b.id}) holds "
-                                      f"{c['rays_host'] / GB:.0f} GB of rays on the host")
-        elif st == "refine":
-            c = refine_cost(cfg, rs, blocks, train_px, n_levels)
-            secs, host, dev = c["seconds"], c["host_bytes"], c["device_bytes"]
-            notes_by_stage[st] = (f"all {len(blocks)} submodels on one device ({c['state'] / GB:.0f} GB of "
-                                  f"state), {c['rays_host'] / GB:.0f} GB of rays on the host; "
-                                  f"{c['blocks_per_ray']:.1f} blocks per ray")
-        elif st == "bake":
-            c = _memo(memo, (st, rs), bake_cost, cfg, rs, by_id[node.block])
-            secs, host, dev = c["seconds"], c["host_bytes"], c["device_bytes"]
-            notes_by_stage[st] = f"{c['points'] / 1e6:.1f}M field points ({c['macroblock_fraction']:.3f} of " \
-                                 "the macroblocks occupied), forward only"
-        elif st == "package":
-            secs = PACKAGE_FIXED_S + n_eval_views * w * h * REFERENCE_RENDER_S_PER_PIXEL
-            host = (HOST_RUNTIME_GB + 2.0) * GB
-            notes_by_stage[st] = f"manifest, copy, reference renders of {n_eval_views} eval views"
-        elif st == "viewer_check":
-            vc = cfg.viewer_check
-            # the browser (SwiftShader) and the reference renderer each draw every compared view
-            secs = VIEWER_CHECK_FIXED_S + 2 * vc.views * w * h * vc.scale ** 2 * REFERENCE_RENDER_S_PER_PIXEL
-            host = (HOST_RUNTIME_GB + 2.0) * GB
-            notes_by_stage[st] = f"{vc.views} views in headless Chromium and the reference renderer"
-        else:
-            secs = 0.0
-            notes_by_stage[st] = "no cost model for this stage"
-        # on a CPU cluster, every model stage takes one worker slot (resources.train_block's CPUs)
-        slots = rs.num_gpus if rs.num_gpus > 0 else (1.0 if device == "cpu" and st not in CPU_STAGES else 0.0)
-        tasks.append(Task(node.name, st, secs, slots, deps, host / GB, dev / GB))
 
+def _task(wl: _Workload, node) -> Task:
+    """A node's task: its stage's cost, the nodes it reads, and the GPUs (or worker slots) it holds."""
+    st, rs = node.stage, node.resources
+    deps = tuple(sorted({planmod.source_of(v)[0] for v in node.inputs.values()}))
+    secs, host, dev = _STAGE_COSTS.get(st, _unmodelled_cost)(wl, node)
+    # on a CPU cluster, every model stage takes one worker slot (resources.train_block's CPUs)
+    slots = rs.num_gpus if rs.num_gpus > 0 else (1.0 if wl.device == "cpu" and st not in CPU_STAGES else 0.0)
+    return Task(node.name, st, secs, slots, deps, host / GB, dev / GB)
+
+
+# Each stage's cost of one node: (seconds, host bytes, device bytes). The stage's note goes into
+# ``wl.notes_by_stage`` (lod_distill's as a (rays bytes, note) pair: the largest block's note wins).
+
+def _synth_cost(wl: _Workload, node) -> tuple[float, float, float]:
+    sr = wl.cfg.source.synth
+    n = sr.capture.circles * sr.capture.images_per_circle + sr.capture.street_views
+    secs = n * sr.width * sr.height * sr.supersample**2 * SYNTH_S_PER_RAY
+    return secs, HOST_RUNTIME_GB * GB, 0.0
+
+
+def _ingest_cost(wl: _Workload, node) -> tuple[float, float, float]:
+    secs = wl.all_px / DECODE_PIXELS_PER_S + 2 * wl.image_bytes / STORE_BYTES_PER_S + 0.01 * wl.n_img
+    host = HOST_RUNTIME_GB * GB + wl.w * wl.h * 4 * 4 * 2
+    wl.notes_by_stage[node.stage] = (f"{wl.n_img} images: decode + validate at {DECODE_PIXELS_PER_S / 1e6:.0f} "
+                                     f"MP/s, source and scene trees ({wl.image_bytes / GB:.1f} GB each) into the "
+                                     "store; one process")
+    return secs, host, 0.0
+
+
+def _partition_cost(wl: _Workload, node) -> tuple[float, float, float]:
+    secs = wl.all_px * len(wl.blocks) * PRISM_TEST_S + wl.all_px / 8 / STORE_BYTES_PER_S
+    host = (HOST_RUNTIME_GB + 2.0) * GB
+    wl.notes_by_stage[node.stage] = (f"every pixel's ray against {len(wl.blocks)} block prisms at "
+                                     f"{PRISM_TEST_S * 1e6:.2f} us (numpy: one core, more CPUs do not help)")
+    return secs, host, 0.0
+
+
+def _train_block_cost(wl: _Workload, node) -> tuple[float, float, float]:
+    c, big = wl.train[node.block], wl.big
+    wl.notes_by_stage[node.stage] = (
+        f"{big['params'] / 1e6:.0f}M params; state {big['state'] / GB:.1f} GB, rays {big['rays'] / GB:.1f} GB, "
+        f"activations {big['activations'] / GB:.1f} GB (+{big['transient'] / GB:.1f} transient); "
+        f"{big['kept']:.0f} kept + {big['cand']:.0f} candidate samples/ray; train {_hours(big['train_s'])}, "
+        f"eval {_hours(big['eval_s'])}, {big['n_ckpt']} checkpoints of {big['ckpt_bytes'] / GB:.1f} GB "
+        f"{_hours(big['ckpt_s'])}, setup {_hours(big['setup_s'])}")
+    return c["seconds"], c["host_bytes"], c["device_bytes"]
+
+
+def _lod_distill_cost(wl: _Workload, node) -> tuple[float, float, float]:
+    st, rs, lod = node.stage, node.resources, wl.cfg.lod
+    b = wl.by_id[node.block]
+    c = _memo(wl.memo, (st, rs, b.n_rays, len(b.children)), distill_cost, wl.cfg, rs, b, len(b.children))
+    prev = wl.notes_by_stage.get(st, (0.0, ""))
+    if c["rays_host"] >= prev[0]:
+        wl.notes_by_stage[st] = (c["rays_host"], f"{lod.steps} steps of {lod.rays_per_batch} rays + "
+                                 f"{lod.points_per_batch + lod.random_points} field points against "
+                                 f"the frozen children; the largest coarse block ({b.id}) holds "
+                                 f"{c['rays_host'] / GB:.0f} GB of rays on the host")
+    return c["seconds"], c["host_bytes"], c["device_bytes"]
+
+
+def _refine_cost(wl: _Workload, node) -> tuple[float, float, float]:
+    c = refine_cost(wl.cfg, node.resources, wl.blocks, wl.train_px, wl.n_levels)
+    wl.notes_by_stage[node.stage] = (f"all {len(wl.blocks)} submodels on one device ({c['state'] / GB:.0f} GB "
+                                     f"of state), {c['rays_host'] / GB:.0f} GB of rays on the host; "
+                                     f"{c['blocks_per_ray']:.1f} blocks per ray")
+    return c["seconds"], c["host_bytes"], c["device_bytes"]
+
+
+def _bake_cost(wl: _Workload, node) -> tuple[float, float, float]:
+    st, rs = node.stage, node.resources
+    c = _memo(wl.memo, (st, rs), bake_cost, wl.cfg, rs, wl.by_id[node.block])
+    wl.notes_by_stage[st] = f"{c['points'] / 1e6:.1f}M field points ({c['macroblock_fraction']:.3f} of " \
+                            "the macroblocks occupied), forward only"
+    return c["seconds"], c["host_bytes"], c["device_bytes"]
+
+
+def _package_cost(wl: _Workload, node) -> tuple[float, float, float]:
+    secs = PACKAGE_FIXED_S + wl.n_eval_views * wl.w * wl.h * REFERENCE_RENDER_S_PER_PIXEL
+    wl.notes_by_stage[node.stage] = f"manifest, copy, reference renders of {wl.n_eval_views} eval views"
+    return secs, (HOST_RUNTIME_GB + 2.0) * GB, 0.0
+
+
+def _viewer_check_cost(wl: _Workload, node) -> tuple[float, float, float]:
+    vc = wl.cfg.viewer_check
+    # the browser (SwiftShader) and the reference renderer each draw every compared view
+    secs = VIEWER_CHECK_FIXED_S + 2 * vc.views * wl.w * wl.h * vc.scale ** 2 * REFERENCE_RENDER_S_PER_PIXEL
+    wl.notes_by_stage[node.stage] = f"{vc.views} views in headless Chromium and the reference renderer"
+    return secs, (HOST_RUNTIME_GB + 2.0) * GB, 0.0
+
+
+def _unmodelled_cost(wl: _Workload, node) -> tuple[float, float, float]:
+    wl.notes_by_stage[node.stage] = "no cost model for this stage"
+    return 0.0, 0.0, 0.0
+
+
+_STAGE_COSTS = {planmod.SYNTH: _synth_cost, planmod.INGEST: _ingest_cost, planmod.PARTITION: _partition_cost,
+                planmod.TRAIN_BLOCK: _train_block_cost, planmod.LOD_DISTILL: _lod_distill_cost,
+                planmod.REFINE: _refine_cost, planmod.BAKE: _bake_cost, planmod.PACKAGE: _package_cost,
+                planmod.VIEWER_CHECK: _viewer_check_cost}
+
+
+def _stage_costs(tasks: list[Task], res, notes_by_stage: dict[str, Any]) -> tuple[list[StageCost], list[str]]:
+    """Per stage (in the order of its first task) the largest task's memory and time, and a warning
+    where a task needs more than one GPU or than its resources give it."""
     stages: list[StageCost] = []
+    warnings: list[str] = []
     for st in dict.fromkeys(t.stage for t in tasks):
         ts = [t for t in tasks if t.stage == st]
         rs = getattr(res, st)
@@ -567,14 +641,15 @@ def predict(cfg, blocks: list[BlockLoad] | None = None, capture: Capture | None 
         if rs.num_gpus > 1:
             warnings.append(f"{st}: resources.{st}.num_gpus {rs.num_gpus:g}, but the stage is one "
                             "process on one device: the others idle")
-    consts = {"gpu_gathers_per_s": gpu_gathers_per_s(), "cpu_gathers_per_s_per_thread": CPU_GATHERS_PER_S_PER_THREAD,
-              "gathers_per_sample": gathers_per_sample(cfg.train), "kept_samples_per_ray": big["kept"],
-              "candidate_samples_per_ray": big["cand"],
-              "activation_bytes_per_sample": activation_bytes_per_sample(cfg.train)}
-    left = [x["what"] for x in plan.left_out if x.get("what") in ("refine",)]
-    if left:
-        notes.append("refine left out: " + next(x["reason"] for x in plan.left_out if x.get("what") == "refine"))
-    return Prediction(stages, tasks, device, notes, warnings, consts)
+    return stages, warnings
+
+
+def _constants(cfg, big: dict[str, float]) -> dict[str, Any]:
+    """The constants a prediction used, for the report."""
+    return {"gpu_gathers_per_s": gpu_gathers_per_s(), "cpu_gathers_per_s_per_thread": CPU_GATHERS_PER_S_PER_THREAD,
+            "gathers_per_sample": gathers_per_sample(cfg.train), "kept_samples_per_ray": big["kept"],
+            "candidate_samples_per_ray": big["cand"],
+            "activation_bytes_per_sample": activation_bytes_per_sample(cfg.train)}
 
 
 def _memo(memo: dict, key: tuple, fn, *args) -> dict[str, float]:
@@ -587,10 +662,6 @@ def _memo(memo: dict, key: tuple, fn, *args) -> dict[str, float]:
 
 def _note(n) -> str:
     return n[1] if isinstance(n, tuple) else n
-
-
-def _source(ref: str) -> str:
-    return ref.partition("/")[0]
 
 
 # ---------------------------------------------------------------------------------- scheduling
@@ -711,11 +782,12 @@ def report(pred: Prediction, ns: Iterable[int] = (1, 4, 8, 24)) -> str:
     lines += [f"  {s.stage}: {s.note}" for s in pred.stages if s.note]
     lines.append("")
     whole = _Graph(pred.tasks)
-    upto = _Graph(t for t in pred.tasks if t.stage in ("synth", "ingest", "partition", "train_block"))
+    through = planmod.STAGES[:planmod.STAGES.index(planmod.TRAIN_BLOCK) + 1]
+    upto = _Graph(t for t in pred.tasks if t.stage in through)
     lines.append(f"makespan (list scheduling of the graph, longest path first) on N {unit}:")
     for n in ns:
         lines.append(f"  N={n:<3d} whole graph {_hours(whole.schedule(n)):>9}   "
-                     f"through train_block {_hours(upto.schedule(n)):>9}")
+                     f"through {planmod.TRAIN_BLOCK} {_hours(upto.schedule(n)):>9}")
     if pred.notes or pred.warnings:
         lines.append("")
     lines += [f"  assumption: {n}" for n in pred.notes]

@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextlib
 import enum
 import importlib
-import json
 import os
 import sys
 import shutil
@@ -24,9 +23,9 @@ from pathlib import Path
 from typing import Any, Callable
 
 from orchestrator import monitor
-from orchestrator.hashing import blob_hasher, hash_bytes, hash_struct, stage_key
+from orchestrator.hashing import hash_struct, stage_key
 from orchestrator.plan import Node, Plan, source_of
-from orchestrator.store import Fenced, Store, StoreError
+from orchestrator.store import Fenced, Store, StoreError, hash_tree
 from workers.common import BadInput, parse, to_dict
 
 
@@ -151,27 +150,10 @@ def _node_id() -> str | None:
     return None
 
 
-class _HashOnly(Store):
-    """``Store.put_tree``'s walk and manifest with every write replaced by hashing alone."""
-
-    def __init__(self):  # no root: nothing is created
-        pass
-
-    def _put_stream(self, stream):
-        h, n = blob_hasher(), 0
-        for chunk in iter(lambda: stream.read(1 << 20), b""):
-            h.update(chunk)
-            n += len(chunk)
-        return h.hexdigest(), n
-
-    def put_bytes(self, data: bytes) -> str:
-        return hash_bytes(data)
-
-
 def tree_digest(folder: Path) -> str:
     """The digest ``Store.put_tree(folder)`` returns, computed without writing anything."""
     try:
-        return _HashOnly().put_tree(folder)
+        return hash_tree(folder)
     except (StoreError, NotADirectoryError) as e:
         raise BadInput(f"{folder}: {e} (a dataset must be a folder of plain files)") from None
 
@@ -183,10 +165,10 @@ def _preflight_ingest(recipe, inputs: dict[str, Path]) -> None:
 
     source = Path(inputs["source"])
     with _native_stderr_held():
-        raw = ingest._read_source(source, recipe)
-        ingest._validate(raw, recipe, source)
-        ingest._split(raw.names, recipe, source, raw.model_file)
-        ingest._normalize(raw, recipe)
+        raw = ingest.read_source(source, recipe)
+        ingest.validate(raw, recipe, source)
+        ingest.split_views(raw.names, recipe, source, raw.model_file)
+        ingest.normalize(raw, recipe)
 
 
 @contextlib.contextmanager
@@ -351,6 +333,12 @@ class Driver:
         self._record()
 
     @property
+    def external(self) -> dict[str, dict[str, str]]:
+        """{node: {input: digest}} of the user's datasets this driver has hashed (``discard_run``
+        removes those it stored)."""
+        return self._external
+
+    @property
     def complete(self) -> bool:
         return all(r.state in TERMINAL for r in self.runs.values())
 
@@ -422,7 +410,7 @@ class Driver:
 
 def discard_run(store: Store, run_id: str, runs: dict[str, NodeRun],
                 external: dict[str, dict[str, str]] | None = None) -> None:
-    """Undo a run that failed on bad input, so that it leaves the store as it found it (DESIGN §11).
+    """Undo a run that failed on bad input, so that it leaves the store as it found it (docs/design.md §13).
 
     Removed: the run record, the action records of the nodes this run computed (state ``done``),
     the checkpoints of the nodes it started, and every object of their outputs, of those
@@ -432,68 +420,15 @@ def discard_run(store: Store, run_id: str, runs: dict[str, NodeRun],
     ``put_action`` then fails and the node reruns); bad input normally fails before anything is
     stored at all, because a dataset is checked before it is stored (``Driver._start``).
     """
-    io = store._io
     trees: set[str] = {r.digest for r in runs.values() if r.state is State.DONE and r.digest}
     trees |= {d for ds in (external or {}).values() for d in ds.values()}
     for r in runs.values():
         if r.key and r.state is not State.CACHED:
-            ck = f"checkpoints/{r.key}"
-            for name in io.listdir(ck):
-                try:
-                    trees.add(json.loads(io.read_bytes(f"{ck}/{name}"))["tree"])
-                except (FileNotFoundError, ValueError, KeyError, TypeError):
-                    pass
-            io.remove_tree(ck)
+            trees |= store.drop_checkpoints(r.key)
         if r.key and r.state is State.DONE:
-            io.remove(store._act(r.key))
-    io.remove(f"runs/{run_id}.json")
-    store.drop_live(run_id)
-    candidates = set()
-    for d in trees:
-        candidates.add(d)
-        try:
-            candidates.update(e.digest for e in store.open_tree(d).files.values())
-        except StoreError:
-            pass
-    live = _referenced(store)
-    for d in sorted(candidates - live):
-        io.remove(store._obj(d))
-        cached = store.cache_dir / "trees" / d
-        if cached.exists():
-            for dirpath, _, _ in os.walk(cached):
-                os.chmod(dirpath, 0o755)
-            shutil.rmtree(cached, ignore_errors=True)
-
-
-def _referenced(store: Store) -> set[str]:
-    """Every object some run record, action or checkpoint of the store reaches (gc's mark phase
-    with every run a root and no grace period)."""
-    io = store._io
-    roots: set[str] = set()
-    for rec in store.list_runs():
-        for node in rec.get("nodes", {}).values():
-            for d in [node.get("outputs"), *(node.get("inputs") or [])]:
-                if isinstance(d, str):
-                    roots.add(d.split("/")[0])
-    for rel in io.walk_files("actions"):
-        try:
-            roots.add(json.loads(io.read_bytes(rel))["outputs"])
-        except (FileNotFoundError, ValueError, KeyError, TypeError):
-            pass
-    for key in io.listdir("checkpoints"):
-        for name in io.listdir(f"checkpoints/{key}"):
-            try:
-                roots.add(json.loads(io.read_bytes(f"checkpoints/{key}/{name}"))["tree"])
-            except (FileNotFoundError, ValueError, KeyError, TypeError):
-                pass
-    live = set()
-    for d in roots:
-        live.add(d)
-        try:
-            live.update(e.digest for e in store.open_tree(d).files.values())
-        except (StoreError, ValueError):
-            pass
-    return live
+            store.drop_action(r.key)
+    store.delete_run(run_id)
+    store.discard(trees)
 
 
 def _keyed(ref: str) -> str:

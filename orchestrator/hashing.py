@@ -125,7 +125,7 @@ def is_digest(s: Any) -> bool:
 
 
 def stage_key(stage: str, version: int, recipe: Any, inputs: Mapping[str, str]) -> str:
-    """The cache key of one stage instance (DESIGN.md section 2).
+    """The cache key of one stage instance (docs/design.md §2.4).
 
     ``hash_struct(["Stage", stage, version, recipe, [[name, digest], ...] sorted by name])``.
     Input names are kept beside their digests because swapping two inputs (scene <-> partition)

@@ -3,6 +3,10 @@
 The graph is built in two steps because the block fan-out depends on the data: the static prefix
 (source -> ingest -> partition) is known from the config alone; the per-block nodes are added by
 ``expand`` once the partition artifact exists.
+
+This module is the one place that names nodes (:data:`STAGES`, :func:`node_name`) and knows which
+stage feeds which (:func:`lod_nodes`, :func:`needs_refine`, :func:`refine_inputs`,
+:func:`submodel_ref`); the cost model and the report ask it.
 """
 
 from __future__ import annotations
@@ -13,10 +17,20 @@ from pathlib import Path
 from typing import Any, Callable
 
 from orchestrator.config import Config, Resources
-from workers import lod_distill, refine, viewer_check
+from workers import viewer_check
 from workers.common import read_json
 
 VIEWER_DIR = Path(__file__).resolve().parents[1] / "viewer"
+
+#: The stages in pipeline order; each names its module in workers/ and the nodes of that stage.
+STAGES = ("synth", "ingest", "partition", "train_block", "lod_distill", "refine", "bake", "package", "viewer_check")
+SYNTH, INGEST, PARTITION, TRAIN_BLOCK, LOD_DISTILL, REFINE, BAKE, PACKAGE, VIEWER_CHECK = STAGES
+
+
+def node_name(stage: str, block: str | None = None) -> str:
+    """A node's name: the stage's name, and for a per-block stage the block id in brackets
+    (``train_block[L0_0_0]``)."""
+    return stage if block is None else f"{stage}[{block}]"
 
 
 @dataclass
@@ -48,15 +62,97 @@ def build(cfg: Config, base: Path) -> Plan:
     left_out: list[dict[str, str]] = []
     res = cfg.resources
     if cfg.source.kind == "synth":
-        nodes.append(Node("synth", "synth", cfg.source.synth, {}, res.synth))
-        nodes.append(Node("ingest", "ingest", cfg.ingest, {"source": "synth"}, res.ingest))
+        nodes.append(Node(node_name(SYNTH), SYNTH, cfg.source.synth, {}, res.synth))
+        nodes.append(Node(node_name(INGEST), INGEST, cfg.ingest, {"source": node_name(SYNTH)}, res.ingest))
     else:
         source = (base / cfg.source.path).resolve()
-        nodes.append(Node("ingest", "ingest", cfg.ingest, {}, res.ingest,
+        nodes.append(Node(node_name(INGEST), INGEST, cfg.ingest, {}, res.ingest,
                           external={"source": str(source)}))
-        left_out.append({"what": "synth", "reason": f"the photos come from {source}"})
-    nodes.append(Node("partition", "partition", cfg.partition, {"scene": "ingest"}, res.partition))
+        left_out.append({"what": SYNTH, "reason": f"the photos come from {source}"})
+    nodes.append(Node(node_name(PARTITION), PARTITION, cfg.partition, {"scene": node_name(INGEST)}, res.partition))
     return Plan(nodes, left_out)
+
+
+# ------------------------------------------------------------------ which stage feeds which
+
+
+def partition_blocks(partition: Any) -> list[dict]:
+    """Blocks as dicts ({id, level, children, ...}) from a Partition, a partition.json dict or a folder."""
+    if isinstance(partition, (str, Path)):
+        partition = read_json(Path(partition) / "partition.json", "partition.json")
+    if isinstance(partition, dict):
+        return [dict(b) for b in partition.get("blocks", [])]
+    return [{"id": b.id, "level": int(b.level), "children": list(b.children), "parent": b.parent}
+            for b in partition.blocks]
+
+
+def _scene_inputs() -> dict[str, str]:
+    """The inputs every per-block stage starts from: the ingested scene and the partition."""
+    return {"scene": node_name(INGEST), "partition": node_name(PARTITION)}
+
+
+def submodel_producer(block: dict) -> str:
+    """The node that trains a block's submodel: train_block[<id>] (level 0) or lod_distill[<id>]."""
+    return node_name(TRAIN_BLOCK if int(block["level"]) == 0 else LOD_DISTILL, block["id"])
+
+
+def coarse_blocks(partition: Any) -> list[dict]:
+    """Coarse blocks (level >= 1) of a partition (a Partition, partition.json dict or folder), level by
+    level, each ``{"id", "level", "children"}``: the order in which they can be distilled. Empty for a
+    one-level partition (the partition decides which levels a scene needs)."""
+    out = [{"id": b["id"], "level": int(b["level"]), "children": list(b.get("children", []))}
+           for b in partition_blocks(partition) if int(b["level"]) >= 1]
+    return sorted(out, key=lambda b: (b["level"], b["id"]))
+
+
+def lod_nodes(partition: Any) -> list[dict]:
+    """The lod_distill nodes: ``{"name": "lod_distill[<id>]", "block", "level", "inputs"}`` with
+    ``inputs``: input name -> producing node (``scene`` <- ingest, ``partition`` <- partition,
+    ``child:<cid>`` <- train_block[<cid>] or lod_distill[<cid>])."""
+    levels = {b["id"]: int(b["level"]) for b in partition_blocks(partition)}
+    nodes = []
+    for b in coarse_blocks(partition):
+        inputs = _scene_inputs()
+        for c in b["children"]:
+            inputs[f"child:{c}"] = submodel_producer({"id": c, "level": levels.get(c, b["level"] - 1)})
+        nodes.append({"name": node_name(LOD_DISTILL, b["id"]), "block": b["id"], "level": b["level"],
+                      "inputs": inputs})
+    return nodes
+
+
+def needs_refine(partition: Any) -> tuple[bool, str]:
+    """Whether the scene needs the joint stage, and why (pure).
+
+    Joint refinement makes blocks agree where they meet and gives every block one shared MLP; a
+    partition with at most one block per level has no seam and no compositing."""
+    blocks = partition_blocks(partition)
+    per_level: dict[int, int] = {}
+    for b in blocks:
+        per_level[int(b["level"])] = per_level.get(int(b["level"]), 0) + 1
+    if not blocks:
+        return False, "the partition has no blocks"
+    if max(per_level.values()) <= 1:
+        if len(blocks) == 1:
+            return False, "the scene fits one block: no compositing, no joint refinement"
+        return False, "one block per level: no seams to refine"
+    n0 = per_level.get(0, 0)
+    return True, (f"{n0} level-0 blocks meet at seams; {len(blocks)} submodels over {len(per_level)} "
+                  f"level{'s' if len(per_level) != 1 else ''} share one deferred MLP")
+
+
+def refine_inputs(partition: Any) -> dict[str, str]:
+    """Inputs of the refine node: input name -> producing node (``scene``/``partition`` included)."""
+    out = _scene_inputs()
+    for b in partition_blocks(partition):
+        out[f"model:{b['id']}"] = submodel_producer(b)
+    return out
+
+
+def submodel_ref(block: dict, refined: bool) -> str:
+    """The input reference of a block's final submodel (what its bake reads and package scores the
+    bake against): its folder in the refine node's model set when the scene is refined, else the
+    node that trained it."""
+    return f"{node_name(REFINE)}/blocks/{block['id']}" if refined else submodel_producer(block)
 
 
 def expand(cfg: Config, plan: Plan, done: Node, folder: Callable[[], Path]) -> list[Node]:
@@ -67,42 +163,41 @@ def expand(cfg: Config, plan: Plan, done: Node, folder: Callable[[], Path]) -> l
     and the browser check of the packaged scene (its input ``viewer`` is the viewer folder, so a
     viewer change reruns the check alone).
     """
-    if done.stage != "partition":
+    if done.stage != PARTITION:
         return []
     part = read_json(folder() / "partition.json", "partition")
     res = cfg.resources
     new: list[Node] = []
     for b in part["blocks"]:
         if b["level"] == 0:
-            new.append(Node(f"train_block[{b['id']}]", "train_block",
+            new.append(Node(node_name(TRAIN_BLOCK, b["id"]), TRAIN_BLOCK,
                             dataclasses.replace(cfg.train, block=b["id"]),
-                            {"scene": "ingest", "partition": "partition"}, res.train_block,
-                            block=b["id"]))
-    for n in lod_distill.lod_nodes(part):
-        new.append(Node(n["name"], "lod_distill", dataclasses.replace(cfg.lod, block=n["block"]),
+                            _scene_inputs(), res.train_block, block=b["id"]))
+    for n in lod_nodes(part):
+        new.append(Node(n["name"], LOD_DISTILL, dataclasses.replace(cfg.lod, block=n["block"]),
                         n["inputs"], res.lod_distill, block=n["block"]))
-    joint, why = refine.needs_refine(part)
+    joint, why = needs_refine(part)
     if joint:
-        new.append(Node("refine", "refine", cfg.refine, refine.refine_inputs(part), res.refine))
+        new.append(Node(node_name(REFINE), REFINE, cfg.refine, refine_inputs(part), res.refine))
     else:
-        plan.left_out.append({"what": "refine", "reason": why})
-    package_inputs = {"scene": "ingest", "partition": "partition"}
+        plan.left_out.append({"what": REFINE, "reason": why})
+    package_inputs = _scene_inputs()
     for b in part["blocks"]:
-        model = f"refine/blocks/{b['id']}" if joint else refine.producer(b)
-        new.append(Node(f"bake[{b['id']}]", "bake", dataclasses.replace(cfg.bake, block=b["id"]),
-                        {"scene": "ingest", "partition": "partition", "submodel": model},
-                        res.bake, block=b["id"]))
-        package_inputs[f"block:{b['id']}"] = f"bake[{b['id']}]"
+        model = submodel_ref(b, joint)
+        new.append(Node(node_name(BAKE, b["id"]), BAKE, dataclasses.replace(cfg.bake, block=b["id"]),
+                        {**_scene_inputs(), "submodel": model}, res.bake, block=b["id"]))
+        package_inputs[f"block:{b['id']}"] = node_name(BAKE, b["id"])
         package_inputs[f"submodel:{b['id']}"] = model  # the un-baked field: what the bake is scored against
     if joint:
-        package_inputs["mlp"] = "refine"
-    new.append(Node("package", "package", cfg.package, package_inputs, res.package))
+        package_inputs["mlp"] = node_name(REFINE)
+    new.append(Node(node_name(PACKAGE), PACKAGE, cfg.package, package_inputs, res.package))
     ok, why = viewer_check.available() if cfg.browser_check != "off" else (False, "browser_check: off")
     if ok:
-        new.append(Node("viewer_check", "viewer_check", cfg.viewer_check, {"site": "package", "scene": "ingest"},
+        new.append(Node(node_name(VIEWER_CHECK), VIEWER_CHECK, cfg.viewer_check,
+                        {"site": node_name(PACKAGE), "scene": node_name(INGEST)},
                         res.viewer_check, external={"viewer": str(VIEWER_DIR)}))
     else:
-        plan.left_out.append({"what": "viewer_check", "reason": why})
+        plan.left_out.append({"what": VIEWER_CHECK, "reason": why})
     plan.nodes.extend(new)
     return new
 

@@ -7,7 +7,7 @@
     *.png        the plots (matplotlib, Agg backend)
     report.json  the table every plot is drawn from (``FORMAT``)
 
-What it shows (DESIGN.md section 10), each section from what the run's records hold, else a line
+What it shows (docs/design.md §12.2), each section from what the run's records hold, else a line
 saying "not in this run":
 
 * **Error against wall time per block**: PSNR, SSIM and LPIPS on the held-out views from each
@@ -44,11 +44,13 @@ import time
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
+from citymath.metrics import mse_to_psnr
+from orchestrator import plan as planmod
+
 FORMAT = "cityweb.report/1"
 METRICS = ("psnr", "ssim", "lpips")
 CURVE_KEYS = ("step", "wall_s", "cpu_s", "loss", "eval_views", "rays_per_s", "samples_per_ray")
 NOT_IN_RUN = "not in this run"
-_STAGE_ORDER = ("synth", "ingest", "partition", "train_block", "lod_distill", "refine", "bake", "package", "viewer_check")
 
 __all__ = ["write_report", "collect", "read_curve", "aggregate_curves", "schedule",
            "render_work_precision", "plot_bake_work_precision", "plot_render_work_precision", "FORMAT"]
@@ -136,7 +138,7 @@ def _pool_psnr(points: list[dict]) -> float | None:
     if all(_num(p.get("psnr_pooled")) is not None and _num(p.get("eval_pixels")) for p in points):
         px = sum(p["eval_pixels"] for p in points)
         mse = sum(p["eval_pixels"] * 10 ** (-p["psnr_pooled"] / 10) for p in points) / px
-        return -10 * math.log10(max(mse, 1e-12))
+        return mse_to_psnr(mse)
     vals = [_num(p.get("psnr")) for p in points]
     vals = [v for v in vals if v is not None]
     return sum(vals) / len(vals) if vals else None
@@ -216,7 +218,7 @@ def schedule(nodes: Mapping[str, Mapping[str, Any]], created: float | None = Non
 # ------------------------------------------------------------------------------------ the table
 
 def _stage_rank(stage: str) -> tuple:
-    return (_STAGE_ORDER.index(stage) if stage in _STAGE_ORDER else len(_STAGE_ORDER), stage)
+    return (planmod.STAGES.index(stage) if stage in planmod.STAGES else len(planmod.STAGES), stage)
 
 
 def collect(store, run: Mapping[str, Any], extra: Mapping[str, Any] | None = None) -> dict:
@@ -230,65 +232,129 @@ def collect(store, run: Mapping[str, Any], extra: Mapping[str, Any] | None = Non
         n = nodes_rec[name]
         tree = _tree(store, n.get("outputs"))
         metrics = n.get("metrics") or {}
-        row = {"node": name, "stage": n.get("stage"), "block": n.get("block"), "state": n.get("state"),
-               "cached": n.get("state") == "cached", "attempts": n.get("attempts"),
-               "wall_s": _num(n.get("wall_s")), "key": n.get("key"), "outputs": n.get("outputs"),
-               "bytes": tree.size if tree is not None else None,
-               "files": len(tree.files) if tree is not None else None,
-               "start_s": sched[name]["start"], "end_s": sched[name]["end"],
-               "error": (n.get("error") or "").splitlines()[0] if n.get("error") else None,
-               "metrics": {k: v for k, v in metrics.items() if not isinstance(v, (dict, list))}}
-        nodes.append(row)
-        log = _file(store, tree, "log.jsonl")
-        if log is not None:
-            model = _json_file(store, tree, "model.json") or {}
-            rpb = (model.get("recipe") or {}).get("rays_per_batch")
-            pts = read_curve(log.decode("utf-8", "replace"), rpb if isinstance(rpb, int) else None)
-            if pts:
-                curves[name] = {"stage": n.get("stage"), "block": n.get("block"), "points": pts}
-        if n.get("stage") == "bake" or (tree is not None and "bake_log.json" in tree.files):
-            bl = {**(_json_file(store, tree, "bake_log.json") or {}), **metrics}
-            bakes.append({"node": name, "block": bl.get("block") or n.get("block"), "level": bl.get("level"),
-                          "S": bl.get("sparse_grid_resolution"), "T": bl.get("triplane_resolution"),
-                          "bytes": bl.get("bytes"), "vram_bytes": bl.get("vram_bytes"),
-                          "psnr_baked_vs_trained": _num(bl.get("psnr_baked_vs_trained")),
-                          "psnr_baked_vs_gt": _num(bl.get("psnr_baked_vs_gt")),
-                          "psnr_trained_vs_gt": _num(bl.get("psnr_trained_vs_gt")),
-                          "wall_s": _num(n.get("wall_s"))})
-        rows = metrics.get("browser_vs_reference")
-        shots: list = []
-        if not isinstance(rows, list):
-            rows = _json_file(store, tree, "browser_vs_reference.json")
-            if isinstance(rows, dict):
-                shots = [f for f in rows.get("screenshots") or [] if isinstance(f, str)]
-                rows = rows.get("views")
-        if isinstance(rows, list):
-            browser += [{"node": name, "view": str(r.get("view", r.get("camera", i))), "psnr": _num(r.get("psnr")),
-                         "psnr_browser_vs_gt": _num(r.get("psnr_browser_vs_gt")),
-                         "psnr_reference_vs_gt": _num(r.get("psnr_reference_vs_gt")),
-                         "blocks": len(r["blocks"]) if isinstance(r.get("blocks"), list) else None,
-                         "frame_ms": _num(r.get("frame_ms"))}
-                        for i, r in enumerate(rows) if isinstance(r, dict)]
-        if tree is not None:  # in the order the check lists them
-            screenshots += [{"node": name, "name": f, "digest": tree.files[f].digest} for f in shots
-                            if f in tree.files]
-        if n.get("stage") == "package" or (tree is not None and "manifest.json" in tree.files
-                                           and "report.json" in tree.files):
-            rep = _json_file(store, tree, "report.json") or {}
-            man = _json_file(store, tree, "manifest.json") or {}
-            views = [v for v in rep.get("views", []) if isinstance(v, dict)]
-            package = {"node": name, "quality": man.get("quality"), "totals": man.get("totals"),
-                       "views": [{k: v.get(k) for k in ("camera", "width", "height", "psnr", "psnr_trained",
-                                                        "psnr_baked_vs_trained", "psnr_browser_vs_reference")}
-                                 for v in views]}
-            browser += [{"node": name, "view": str(v.get("camera")), "psnr": _num(v["psnr_browser_vs_reference"])}
-                        for v in views if "psnr_browser_vs_reference" in v]
-    # trained PSNR beside each bake: the training log's last evaluation of the same block
+        nodes.append(_node_row(name, n, tree, metrics, sched[name]))
+        curve = _node_curve(store, tree, n)
+        if curve is not None:
+            curves[name] = curve
+        if n.get("stage") == planmod.BAKE or (tree is not None and "bake_log.json" in tree.files):
+            bakes.append(_bake_row(store, tree, name, n, metrics))
+        rows, shots = _browser_rows(store, tree, name, metrics)
+        browser += rows
+        screenshots += shots
+        if n.get("stage") == planmod.PACKAGE or (tree is not None and "manifest.json" in tree.files
+                                                 and "report.json" in tree.files):
+            package, rows = _package_rows(store, tree, name)
+            browser += rows
+    _add_train_log_psnr(bakes, curves)
+    stages = _stage_rows(nodes)
+    overhead = _overhead(stages, sched, nodes_rec, created, end)
+    table = {
+        "format": FORMAT,
+        "run": {"run_id": run.get("run_id"), "state": run.get("state"), "created": created, "finished": end,
+                "wall_s": overhead["run_wall_s"], "host": run.get("host"), "meta": run.get("meta", {}),
+                "states": {s: sum(n.get("state") == s for n in nodes_rec.values())
+                           for s in sorted({n.get("state") for n in nodes_rec.values() if n.get("state")})}},
+        "nodes": nodes, "stages": stages, "curves": curves, "stage_curves": _stage_curves(curves, sched, nodes_rec),
+        "overhead": overhead,
+        "baked_vs_trained": bakes or None,
+        "package": package,
+        "browser_vs_reference": browser or None,
+        "screenshots": screenshots or None,
+        "sizes": {"total_bytes": sum(r["bytes"] or 0 for r in nodes),
+                  "by_stage": {s["stage"]: s["bytes"] for s in stages},
+                  "bake_bytes": sum(b["bytes"] or 0 for b in bakes) if bakes else None,
+                  "bake_vram_bytes": sum(b["vram_bytes"] or 0 for b in bakes) if bakes else None},
+        "work_precision": {"render": None, "bake": _bake_work_precision(bakes, extra)},
+    }
+    if (extra or {}).get("render_sweep"):
+        table["work_precision"]["render"] = list(extra["render_sweep"])
+    return table
+
+
+def _node_row(name: str, n: Mapping[str, Any], tree, metrics: Mapping[str, Any], span: Mapping[str, Any]) -> dict:
+    """A node's row of the table: its record, its output's size and its place on the timeline."""
+    return {"node": name, "stage": n.get("stage"), "block": n.get("block"), "state": n.get("state"),
+            "cached": n.get("state") == "cached", "attempts": n.get("attempts"),
+            "wall_s": _num(n.get("wall_s")), "key": n.get("key"), "outputs": n.get("outputs"),
+            "bytes": tree.size if tree is not None else None,
+            "files": len(tree.files) if tree is not None else None,
+            "start_s": span["start"], "end_s": span["end"],
+            "error": (n.get("error") or "").splitlines()[0] if n.get("error") else None,
+            "metrics": {k: v for k, v in metrics.items() if not isinstance(v, (dict, list))}}
+
+
+def _node_curve(store, tree, n: Mapping[str, Any]) -> dict | None:
+    """The evaluations of a node's ``log.jsonl`` (None without a log or without evaluations)."""
+    log = _file(store, tree, "log.jsonl")
+    if log is None:
+        return None
+    model = _json_file(store, tree, "model.json") or {}
+    rpb = (model.get("recipe") or {}).get("rays_per_batch")
+    pts = read_curve(log.decode("utf-8", "replace"), rpb if isinstance(rpb, int) else None)
+    return {"stage": n.get("stage"), "block": n.get("block"), "points": pts} if pts else None
+
+
+def _bake_row(store, tree, name: str, n: Mapping[str, Any], metrics: Mapping[str, Any]) -> dict:
+    """A bake node's sizes and PSNRs (its ``bake_log.json`` and metrics)."""
+    bl = {**(_json_file(store, tree, "bake_log.json") or {}), **metrics}
+    return {"node": name, "block": bl.get("block") or n.get("block"), "level": bl.get("level"),
+            "S": bl.get("sparse_grid_resolution"), "T": bl.get("triplane_resolution"),
+            "bytes": bl.get("bytes"), "vram_bytes": bl.get("vram_bytes"),
+            "psnr_baked_vs_trained": _num(bl.get("psnr_baked_vs_trained")),
+            "psnr_baked_vs_gt": _num(bl.get("psnr_baked_vs_gt")),
+            "psnr_trained_vs_gt": _num(bl.get("psnr_trained_vs_gt")),
+            "wall_s": _num(n.get("wall_s"))}
+
+
+def _browser_rows(store, tree, name: str, metrics: Mapping[str, Any]) -> tuple[list[dict], list[dict]]:
+    """A node's browser-against-reference rows (its metrics, else its ``browser_vs_reference.json``)
+    and the screenshots that file lists, in its order."""
+    rows = metrics.get("browser_vs_reference")
+    shots: list = []
+    if not isinstance(rows, list):
+        rows = _json_file(store, tree, "browser_vs_reference.json")
+        if isinstance(rows, dict):
+            shots = [f for f in rows.get("screenshots") or [] if isinstance(f, str)]
+            rows = rows.get("views")
+    out = []
+    if isinstance(rows, list):
+        out = [{"node": name, "view": str(r.get("view", r.get("camera", i))), "psnr": _num(r.get("psnr")),
+                "psnr_browser_vs_gt": _num(r.get("psnr_browser_vs_gt")),
+                "psnr_reference_vs_gt": _num(r.get("psnr_reference_vs_gt")),
+                "blocks": len(r["blocks"]) if isinstance(r.get("blocks"), list) else None,
+                "frame_ms": _num(r.get("frame_ms"))}
+               for i, r in enumerate(rows) if isinstance(r, dict)]
+    screenshots = []
+    if tree is not None:
+        screenshots = [{"node": name, "name": f, "digest": tree.files[f].digest} for f in shots if f in tree.files]
+    return out, screenshots
+
+
+def _package_rows(store, tree, name: str) -> tuple[dict, list[dict]]:
+    """A package node's scene-level quality (its manifest and ``report.json``) and the browser rows
+    of the views that carry ``psnr_browser_vs_reference``."""
+    rep = _json_file(store, tree, "report.json") or {}
+    man = _json_file(store, tree, "manifest.json") or {}
+    views = [v for v in rep.get("views", []) if isinstance(v, dict)]
+    package = {"node": name, "quality": man.get("quality"), "totals": man.get("totals"),
+               "views": [{k: v.get(k) for k in ("camera", "width", "height", "psnr", "psnr_trained",
+                                                "psnr_baked_vs_trained", "psnr_browser_vs_reference")}
+                         for v in views]}
+    browser = [{"node": name, "view": str(v.get("camera")), "psnr": _num(v["psnr_browser_vs_reference"])}
+               for v in views if "psnr_browser_vs_reference" in v]
+    return package, browser
+
+
+def _add_train_log_psnr(bakes: list[dict], curves: Mapping[str, dict]) -> None:
+    """The trained PSNR beside each bake: the training log's last evaluation of the same block."""
     final_by_block = {c["block"]: c["points"][-1] for c in curves.values()
-                      if c["block"] and c["points"] and c["stage"] in ("train_block", "lod_distill")}
+                      if c["block"] and c["points"] and c["stage"] in (planmod.TRAIN_BLOCK, planmod.LOD_DISTILL)}
     for b in bakes:
         b["psnr_train_log"] = _num((final_by_block.get(b["block"]) or {}).get("psnr"))
 
+
+def _stage_rows(nodes: list[dict]) -> list[dict]:
+    """Per stage, in pipeline order: node counts by state, compute time, span and bytes."""
     stages = []
     for stage in sorted({r["stage"] or "?" for r in nodes}, key=_stage_rank):
         rs = [r for r in nodes if (r["stage"] or "?") == stage]
@@ -299,6 +365,11 @@ def collect(store, run: Mapping[str, Any], extra: Mapping[str, Any] | None = Non
                        "cached_compute_s": sum(r["wall_s"] or 0.0 for r in rs if r["state"] == "cached"),
                        "start_s": min(r["start_s"] for r in rs), "end_s": max(r["end_s"] for r in rs),
                        "bytes": sum(r["bytes"] or 0 for r in rs)})
+    return stages
+
+
+def _stage_curves(curves: Mapping[str, dict], sched: Mapping[str, dict], nodes_rec: Mapping[str, Any]) -> dict:
+    """Per stage, its nodes' curves aggregated on the run's time axis (cache hits marked)."""
     stage_curves = {}
     for stage in sorted({c["stage"] for c in curves.values()}, key=_stage_rank):
         cs = {k: c["points"] for k, c in curves.items() if c["stage"] == stage}
@@ -306,7 +377,12 @@ def collect(store, run: Mapping[str, Any], extra: Mapping[str, Any] | None = Non
         if all(nodes_rec[k].get("state") == "cached" for k in cs):  # times are the original run's
             for row in stage_curves[stage]:
                 row["cached"] = True
+    return stage_curves
 
+
+def _overhead(stages: list[dict], sched: Mapping[str, dict], nodes_rec: Mapping[str, Any],
+              created: float | None, end: float | None) -> dict:
+    """The run's wall time against its nodes' compute time and critical path."""
     compute = sum(s["compute_s"] for s in stages)
     cp = max((v["end"] for v in sched.values()), default=0.0)
     run_wall = (end - created) if end is not None and created is not None else None
@@ -318,32 +394,16 @@ def collect(store, run: Mapping[str, Any], extra: Mapping[str, Any] | None = Non
         overhead["overhead_vs_serial_compute_s"] = run_wall - compute
         overhead["overhead_share_serial"] = (run_wall - compute) / run_wall
         overhead["overhead_share_critical_path"] = (run_wall - cp) / run_wall
-    table = {
-        "format": FORMAT,
-        "run": {"run_id": run.get("run_id"), "state": run.get("state"), "created": created, "finished": end,
-                "wall_s": run_wall, "host": run.get("host"), "meta": run.get("meta", {}),
-                "states": {s: sum(n.get("state") == s for n in nodes_rec.values())
-                           for s in sorted({n.get("state") for n in nodes_rec.values() if n.get("state")})}},
-        "nodes": nodes, "stages": stages, "curves": curves, "stage_curves": stage_curves,
-        "overhead": overhead,
-        "baked_vs_trained": bakes or None,
-        "package": package,
-        "browser_vs_reference": browser or None,
-        "screenshots": screenshots or None,
-        "sizes": {"total_bytes": sum(r["bytes"] or 0 for r in nodes),
-                  "by_stage": {s["stage"]: s["bytes"] for s in stages},
-                  "bake_bytes": sum(b["bytes"] or 0 for b in bakes) if bakes else None,
-                  "bake_vram_bytes": sum(b["vram_bytes"] or 0 for b in bakes) if bakes else None},
-        "work_precision": {"render": None, "bake": None},
-    }
+    return overhead
+
+
+def _bake_work_precision(bakes: list[dict], extra: Mapping[str, Any] | None) -> list[dict] | None:
+    """Bake error against size: the run's bakes and the sweep rows of ``extra["bake_sweep"]``."""
     sweep = list((extra or {}).get("bake_sweep") or [])
     wp_bake = [{k: b.get(k) for k in ("block", "S", "T", "bytes", "vram_bytes", "psnr_baked_vs_trained")}
                | {"source": "run"} for b in bakes if b.get("bytes") and b.get("psnr_baked_vs_trained") is not None]
     wp_bake += [dict(r, source=r.get("source", "sweep")) for r in sweep]
-    table["work_precision"]["bake"] = wp_bake or None
-    if (extra or {}).get("render_sweep"):
-        table["work_precision"]["render"] = list(extra["render_sweep"])
-    return table
+    return wp_bake or None
 
 
 # ------------------------------------------------------------------------------ work-precision
@@ -358,7 +418,8 @@ def render_work_precision(submodel: Path, scene: Path, partition: Path, samples:
     import torch
 
     from workers.common import parse, read_json
-    from workers.train_block import Recipe, load_block, load_submodel
+    from workers.submodel import load_submodel
+    from workers.train_block import Recipe, load_block
 
     meta = read_json(Path(submodel) / "model.json", "model.json")
     recipe = parse(Recipe, meta["recipe"], "model.json recipe")
@@ -393,8 +454,8 @@ def render_work_precision(submodel: Path, scene: Path, partition: Path, samples:
         mse_gt = float(((rgb - gt) ** 2).mean())
         rows.append({"block": meta["block"], "samples": spp, "trained": spp == base, "samples_per_ray": n,
                      "us_per_ray": 1e6 * sec / len(o), "rays": len(o),
-                     "psnr_vs_ref": -10 * math.log10(max(mse_ref, 1e-12)), "rmse_vs_ref": math.sqrt(mse_ref),
-                     "psnr_vs_gt": -10 * math.log10(max(mse_gt, 1e-12)),
+                     "psnr_vs_ref": mse_to_psnr(mse_ref), "rmse_vs_ref": math.sqrt(mse_ref),
+                     "psnr_vs_gt": mse_to_psnr(mse_gt),
                      "ref_samples": base * ref_factor, "ref_samples_per_ray": ref_n,
                      "threads": torch.get_num_threads()})
     model.step = 4.0 / base
@@ -405,15 +466,15 @@ def _render_wp_for_run(store, table: dict, nodes_rec: Mapping[str, Any], **kw) -
     """Work-precision rows from the run's first trained block submodel (and why not, if none)."""
     by_digest = {n.get("outputs"): n for n in nodes_rec.values() if n.get("outputs")}
     for row in table["nodes"]:
-        if row["stage"] != "train_block" or row["state"] not in ("done", "cached") or not row["outputs"]:
+        if row["stage"] != planmod.TRAIN_BLOCK or row["state"] not in ("done", "cached") or not row["outputs"]:
             continue
         n = nodes_rec[row["node"]]
         ins = {by_digest[d].get("stage"): d for d in (n.get("inputs") or []) if d in by_digest}
-        if "ingest" not in ins or "partition" not in ins:
+        if planmod.INGEST not in ins or planmod.PARTITION not in ins:
             continue
         try:
-            return render_work_precision(store.materialize(row["outputs"]), store.materialize(ins["ingest"]),
-                                         store.materialize(ins["partition"]), **kw), row["node"]
+            return render_work_precision(store.materialize(row["outputs"]), store.materialize(ins[planmod.INGEST]),
+                                         store.materialize(ins[planmod.PARTITION]), **kw), row["node"]
         except Exception as e:  # noqa: BLE001 - the rest of the report still stands
             return None, f"{row['node']}: {type(e).__name__}: {e}"
     return None, "no trained block submodel in this run"
@@ -421,7 +482,8 @@ def _render_wp_for_run(store, table: dict, nodes_rec: Mapping[str, Any], **kw) -
 
 # ------------------------------------------------------------------------------------- plots
 
-def _plt():
+def pyplot():
+    """matplotlib's pyplot on the file-only Agg backend (no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -430,14 +492,16 @@ def _plt():
     return plt
 
 
-def _save(fig, path: Path) -> Path:
+def save_figure(fig, path: Path) -> Path:
+    """Write ``fig`` as a PNG at 90 dpi, without the Software tag (the bytes do not name the
+    matplotlib version), and close it."""
     fig.savefig(path, dpi=90, format="png", metadata={"Software": None})
-    _plt().close(fig)
+    pyplot().close(fig)
     return path
 
 
 def _colors(keys: Iterable[str]) -> dict[str, Any]:
-    plt = _plt()
+    plt = pyplot()
     cmap = plt.get_cmap("tab10")
     return {k: cmap(i % 10) for i, k in enumerate(keys)}
 
@@ -445,10 +509,10 @@ def _colors(keys: Iterable[str]) -> dict[str, Any]:
 def plot_error_vs_time_blocks(curves: Mapping[str, dict], path: Path) -> Path | None:
     if not curves:
         return None
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     col = _colors(curves)
-    styles = {"train_block": "-", "lod_distill": "--", "refine": ":"}
+    styles = {planmod.TRAIN_BLOCK: "-", planmod.LOD_DISTILL: "--", planmod.REFINE: ":"}
     for ax, m in zip(axes, METRICS):
         any_ = False
         for name, c in curves.items():
@@ -465,14 +529,14 @@ def plot_error_vs_time_blocks(curves: Mapping[str, dict], path: Path) -> Path | 
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7, loc="best")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_error_vs_time_stages(table: dict, path: Path) -> Path | None:
     nodes = table["nodes"]
     if not nodes:
         return None
-    plt = _plt()
+    plt = pyplot()
     fig, (ax, gantt) = plt.subplots(2, 1, figsize=(11, 7), height_ratios=[3, 2], sharex=True)
     stages = [s["stage"] for s in table["stages"]]
     col = _colors(stages)
@@ -489,14 +553,15 @@ def plot_error_vs_time_stages(table: dict, path: Path) -> Path | None:
         row = next((r for r in nodes if r["node"] == b["node"]), None)
         if row and b.get("psnr_baked_vs_gt") is not None:
             drawn = True
-            ax.plot(row["end_s"], b["psnr_baked_vs_gt"], "s", color=col.get("bake"), ms=6)
+            ax.plot(row["end_s"], b["psnr_baked_vs_gt"], "s", color=col.get(planmod.BAKE), ms=6)
     pkg = table.get("package") or {}
     q = pkg.get("quality") or {}
     if q.get("baked_psnr") is not None:
         row = next((r for r in nodes if r["node"] == pkg["node"]), None)
         if row:
             drawn = True
-            ax.plot(row["end_s"], q["baked_psnr"], "*", color=col.get("package"), ms=12, label="package (baked scene)")
+            ax.plot(row["end_s"], q["baked_psnr"], "*", color=col.get(planmod.PACKAGE), ms=12,
+                    label=f"{planmod.PACKAGE} (baked scene)")
     if not drawn:
         ax.text(0.5, 0.5, "no stage logged errors in this run", ha="center", va="center", transform=ax.transAxes)
     ax.set_ylabel("PSNR (dB), held-out views")
@@ -515,14 +580,14 @@ def plot_error_vs_time_stages(table: dict, path: Path) -> Path | None:
                                          "critical-path schedule of measured node times; cache hits take 0"))
     gantt.grid(alpha=0.3, axis="x")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_stage_times(table: dict, path: Path) -> Path | None:
     stages = table["stages"]
     if not stages:
         return None
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(8, 3.6))
     names = [s["stage"] for s in stages]
     x = range(len(names))
@@ -538,14 +603,14 @@ def plot_stage_times(table: dict, path: Path) -> Path | None:
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_baked_vs_trained(table: dict, path: Path) -> Path | None:
     bakes = table.get("baked_vs_trained") or []
     if not bakes:
         return None
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(max(8, 1.5 * len(bakes) + 5), 3.8))
     keys = [("psnr_train_log", "trained vs photo (training eval)"), ("psnr_trained_vs_gt", "trained vs photo (bake eval)"),
             ("psnr_baked_vs_gt", "baked vs photo"), ("psnr_baked_vs_trained", "baked vs trained")]
@@ -563,14 +628,14 @@ def plot_baked_vs_trained(table: dict, path: Path) -> Path | None:
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_browser(table: dict, path: Path) -> Path | None:
     rows = [r for r in table.get("browser_vs_reference") or [] if r.get("psnr") is not None]
     if not rows:
         return None
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(max(6, 0.8 * len(rows) + 2), 3.4))
     ax.bar(range(len(rows)), [r["psnr"] for r in rows])
     ax.set_xticks(range(len(rows)), [r["view"] for r in rows], rotation=30, fontsize=7)
@@ -578,14 +643,14 @@ def plot_browser(table: dict, path: Path) -> Path | None:
     ax.set_title("Browser against the reference renderer")
     ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_sizes(table: dict, path: Path) -> Path | None:
     rows = [r for r in table["nodes"] if r.get("bytes")]
     if not rows:
         return None
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(9, 0.3 * len(rows) + 1.6))
     col = _colors([s["stage"] for s in table["stages"]])
     ax.barh(range(len(rows)), [r["bytes"] for r in rows], color=[col.get(r["stage"] or "?") for r in rows])
@@ -600,7 +665,7 @@ def plot_sizes(table: dict, path: Path) -> Path | None:
     ax.set_title("Sizes")
     ax.grid(alpha=0.3, axis="x")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_render_work_precision(rows: list[dict], path: Path) -> Path | None:
@@ -608,7 +673,7 @@ def plot_render_work_precision(rows: list[dict], path: Path) -> Path | None:
     rows = [r for r in rows or [] if r.get("psnr_vs_ref") is not None]
     if not rows:
         return None
-    plt = _plt()
+    plt = pyplot()
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 3.8))
     for blk in sorted({str(r.get("block")) for r in rows}):
         rs = sorted((r for r in rows if str(r.get("block")) == blk), key=lambda r: r["samples"])
@@ -631,7 +696,7 @@ def plot_render_work_precision(rows: list[dict], path: Path) -> Path | None:
     b.set_title("... against time", fontsize=9)
     a.legend(fontsize=7)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_bake_work_precision(rows: list[dict], path: Path) -> Path | None:
@@ -640,7 +705,7 @@ def plot_bake_work_precision(rows: list[dict], path: Path) -> Path | None:
     rows = [r for r in rows or [] if r.get("psnr_baked_vs_trained") is not None and r.get("bytes")]
     if not rows:
         return None
-    plt = _plt()
+    plt = pyplot()
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 3.8))
     groups = sorted({(str(r.get("block")), str(r.get("source", ""))) for r in rows})
     for blk, src in groups:
@@ -664,7 +729,7 @@ def plot_bake_work_precision(rows: list[dict], path: Path) -> Path | None:
     b.set_title("Bake error against grid resolution", fontsize=9)
     a.legend(fontsize=7)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 # --------------------------------------------------------------------------------------- html
@@ -718,21 +783,31 @@ def _when(t: float | None) -> str:
 
 
 def _html(table: dict) -> str:
-    run, ov, plots = table["run"], table["overhead"], table["plots"]
-    wp = table["work_precision"]
-    s = [f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>cityweb run "
-         f"{html.escape(str(run['run_id']))}</title><style>{_CSS}</style></head><body>",
-         f"<h1>Run <code>{html.escape(str(run['run_id']))}</code>: {html.escape(str(run['state']))}</h1>",
-         f"<p>Created {_when(run['created'])}, finished {_when(run['finished'])}; run wall time "
-         f"{_fmt(ov.get('run_wall_s'))} s, node compute {_fmt(ov['compute_s'])} s, critical path "
-         f"{_fmt(ov['critical_path_s'])} s. Nodes: "
-         + ", ".join(f"{v} {html.escape(k)}" for k, v in run["states"].items())
-         + f". Config: <code>{html.escape(str(run['meta'].get('config', '?')))}</code>. "
-         "The numbers of every plot are in <a href=\"report.json\">report.json</a>.</p>",
-         "<h2>Error against wall time, per block</h2>",
+    sections = (_html_head, _html_blocks, _html_stages, _html_bake, _html_package, _html_browser, _html_sizes,
+                _html_work_precision, _html_nodes)
+    return "\n".join(part for section in sections for part in section(table))
+
+
+def _html_head(table: dict) -> list[str]:
+    """The page's head and the run's summary line."""
+    run, ov = table["run"], table["overhead"]
+    return [f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>cityweb run "
+            f"{html.escape(str(run['run_id']))}</title><style>{_CSS}</style></head><body>",
+            f"<h1>Run <code>{html.escape(str(run['run_id']))}</code>: {html.escape(str(run['state']))}</h1>",
+            f"<p>Created {_when(run['created'])}, finished {_when(run['finished'])}; run wall time "
+            f"{_fmt(ov.get('run_wall_s'))} s, node compute {_fmt(ov['compute_s'])} s, critical path "
+            f"{_fmt(ov['critical_path_s'])} s. Nodes: "
+            + ", ".join(f"{v} {html.escape(k)}" for k, v in run["states"].items())
+            + f". Config: <code>{html.escape(str(run['meta'].get('config', '?')))}</code>. "
+            "The numbers of every plot are in <a href=\"report.json\">report.json</a>.</p>"]
+
+
+def _html_blocks(table: dict) -> list[str]:
+    """Error against wall time per block: the plot and each curve's last evaluation."""
+    s = ["<h2>Error against wall time, per block</h2>",
          "<p>Held-out views of each block (its own pixels), from each training node's <code>log.jsonl</code>; "
          "time is the node's own clock, evaluations included.</p>",
-         _img(plots, "error_vs_time_blocks", "PSNR, SSIM, LPIPS against wall time per block",
+         _img(table["plots"], "error_vs_time_blocks", "PSNR, SSIM, LPIPS against wall time per block",
               "no node of this run logged evaluations")]
     if table["curves"]:
         rows = []
@@ -743,31 +818,41 @@ def _html(table: dict) -> str:
         s.append(_table(rows, [("node", "node"), ("stage", "stage"), ("evals", "evals"), ("step", "last step"),
                                ("wall_s", "wall s"), ("train_s", "train s (no evals)"), ("loss", "loss"),
                                ("psnr", "PSNR dB"), ("ssim", "SSIM"), ("lpips", "LPIPS")]))
-    s += ["<h2>Error against run time, per stage</h2>",
-          "<p>Each stage's errors pooled over its nodes at the steps all of them evaluated, placed on the "
-          "run's time axis; below, every node's span (hatched: cache hit). "
-          + ("Times are the nodes' recorded start and end." if ov["timeline"] == "measured" else
-             "Run records hold compute times, not start times: the timeline is the critical-path schedule "
-             "(a node starts when its inputs are done), a lower bound of the real one on finite workers.")
-          + "</p>",
-          _img(plots, "error_vs_time_stages", "Error against run time per stage, and the timeline"),
-          _table(table["stages"], [("stage", "stage"), ("nodes", "nodes"), ("done", "done"), ("cached", "cached"),
-                                   ("failed", "failed"), ("cancelled", "cancelled"), ("compute_s", "compute s"),
-                                   ("cached_compute_s", "saved by cache s"), ("start_s", "start s"),
-                                   ("end_s", "end s"), ("bytes", "bytes")], {"bytes": _bytes}),
-          _img(plots, "stage_times", "Compute time per stage"),
-          "<h3>Orchestration overhead</h3>",
-          _table([ov], [("run_wall_s", "run wall s"), ("compute_s", "node compute s"),
-                        ("critical_path_s", "critical path s"),
-                        ("overhead_vs_serial_compute_s", "wall - compute s"),
-                        ("overhead_share_serial", "share (1 worker)"),
-                        ("overhead_share_critical_path", "share (vs critical path)")]),
-          "<p>Run wall time is the run record's span (driver, Ray start, store reads and writes, task "
-          "start-up, scheduling); node compute is the stages' own <code>wall_s</code>. With one worker the "
-          "overhead is wall - compute; with more, the critical path bounds the compute part from below.</p>",
-          "<h2>Baked against trained</h2>"]
+    return s
+
+
+def _html_stages(table: dict) -> list[str]:
+    """Error against run time per stage, the stages' table and times, the orchestration overhead."""
+    ov, plots = table["overhead"], table["plots"]
+    return ["<h2>Error against run time, per stage</h2>",
+            "<p>Each stage's errors pooled over its nodes at the steps all of them evaluated, placed on the "
+            "run's time axis; below, every node's span (hatched: cache hit). "
+            + ("Times are the nodes' recorded start and end." if ov["timeline"] == "measured" else
+               "Run records hold compute times, not start times: the timeline is the critical-path schedule "
+               "(a node starts when its inputs are done), a lower bound of the real one on finite workers.")
+            + "</p>",
+            _img(plots, "error_vs_time_stages", "Error against run time per stage, and the timeline"),
+            _table(table["stages"], [("stage", "stage"), ("nodes", "nodes"), ("done", "done"), ("cached", "cached"),
+                                     ("failed", "failed"), ("cancelled", "cancelled"), ("compute_s", "compute s"),
+                                     ("cached_compute_s", "saved by cache s"), ("start_s", "start s"),
+                                     ("end_s", "end s"), ("bytes", "bytes")], {"bytes": _bytes}),
+            _img(plots, "stage_times", "Compute time per stage"),
+            "<h3>Orchestration overhead</h3>",
+            _table([ov], [("run_wall_s", "run wall s"), ("compute_s", "node compute s"),
+                          ("critical_path_s", "critical path s"),
+                          ("overhead_vs_serial_compute_s", "wall - compute s"),
+                          ("overhead_share_serial", "share (1 worker)"),
+                          ("overhead_share_critical_path", "share (vs critical path)")]),
+            "<p>Run wall time is the run record's span (driver, Ray start, store reads and writes, task "
+            "start-up, scheduling); node compute is the stages' own <code>wall_s</code>. With one worker the "
+            "overhead is wall - compute; with more, the critical path bounds the compute part from below.</p>"]
+
+
+def _html_bake(table: dict) -> list[str]:
+    """Baked against trained, per bake node."""
+    s = ["<h2>Baked against trained</h2>"]
     if table["baked_vs_trained"]:
-        s += [_img(plots, "baked_vs_trained", "Baked against trained per block"),
+        s += [_img(table["plots"], "baked_vs_trained", "Baked against trained per block"),
               _table(table["baked_vs_trained"], [("block", "block"), ("S", "S"), ("T", "T"), ("bytes", "bytes"),
                                                  ("vram_bytes", "VRAM est."), ("psnr_train_log", "trained dB (log)"),
                                                  ("psnr_trained_vs_gt", "trained vs photo dB"),
@@ -776,32 +861,42 @@ def _html(table: dict) -> str:
                                                  ("wall_s", "bake s")], {"bytes": _bytes, "vram_bytes": _bytes})]
     else:
         s.append(f'<p class="absent">Bake: {NOT_IN_RUN}.</p>')
+    return s
+
+
+def _html_package(table: dict) -> list[str]:
+    """The package's quality report (still under "Baked against trained"): the scene against the
+    photos and the trained fields, per view."""
     pkg = table["package"]
-    if pkg:
-        q = pkg.get("quality") or {}
-        scale = q.get("eval_scale", 1.0)
-        at = "full resolution" if scale == 1 else f"scale {_fmt(scale)}"
-        s.append(f"<p>Package (reference renderer, the viewer's level-of-detail cut, held-out views at {at}): "
-                 f"baked scene {_fmt(q.get('baked_psnr'))} dB (quarter scale {_fmt(q.get('baked_psnr_quarter'))} dB), "
-                 f"trained composite {_fmt(q.get('trained_psnr'))} dB ({_fmt(q.get('baked_minus_trained_db'))} dB)"
-                 + (f"; off the capture path: baked {_fmt(q.get('baked_psnr_offpath'))} dB, trained "
-                    f"{_fmt(q.get('trained_psnr_offpath'))} dB" if q.get("views_offpath") else "")
-                 + f"; background pixels inside the footprint {q.get('background_px_in_footprint', 'n/a')}; "
-                 f"{_bytes((pkg.get('totals') or {}).get('bytes'))}, "
-                 f"VRAM {_bytes((pkg.get('totals') or {}).get('vram_bytes'))}.</p>")
-        if pkg["views"]:
-            rows = [{**v, "kind": "off-path" if v.get("offpath") else "interleaved",
-                     "psnr_quarter": (v.get("quarter") or {}).get("psnr")} for v in pkg["views"]]
-            s.append(_table(rows, [("camera", "view"), ("kind", "kind"), ("width", "w"), ("height", "h"),
-                                   ("psnr", "baked dB"), ("psnr_quarter", "baked dB (1/4)"),
-                                   ("psnr_trained", "trained dB"),
-                                   ("psnr_baked_vs_trained", "baked vs trained dB"),
-                                   ("background_px_in_footprint", "holes px")]))
-    else:
-        s.append(f'<p class="absent">Package (scene-level quality report): {NOT_IN_RUN}.</p>')
-    s.append("<h2>Browser against reference</h2>")
+    if not pkg:
+        return [f'<p class="absent">Package (scene-level quality report): {NOT_IN_RUN}.</p>']
+    q = pkg.get("quality") or {}
+    scale = q.get("eval_scale", 1.0)
+    at = "full resolution" if scale == 1 else f"scale {_fmt(scale)}"
+    s = [f"<p>Package (reference renderer, the viewer's level-of-detail cut, held-out views at {at}): "
+         f"baked scene {_fmt(q.get('baked_psnr'))} dB (quarter scale {_fmt(q.get('baked_psnr_quarter'))} dB), "
+         f"trained composite {_fmt(q.get('trained_psnr'))} dB ({_fmt(q.get('baked_minus_trained_db'))} dB)"
+         + (f"; off the capture path: baked {_fmt(q.get('baked_psnr_offpath'))} dB, trained "
+            f"{_fmt(q.get('trained_psnr_offpath'))} dB" if q.get("views_offpath") else "")
+         + f"; background pixels inside the footprint {q.get('background_px_in_footprint', 'n/a')}; "
+         f"{_bytes((pkg.get('totals') or {}).get('bytes'))}, "
+         f"VRAM {_bytes((pkg.get('totals') or {}).get('vram_bytes'))}.</p>"]
+    if pkg["views"]:
+        rows = [{**v, "kind": "off-path" if v.get("offpath") else "interleaved",
+                 "psnr_quarter": (v.get("quarter") or {}).get("psnr")} for v in pkg["views"]]
+        s.append(_table(rows, [("camera", "view"), ("kind", "kind"), ("width", "w"), ("height", "h"),
+                               ("psnr", "baked dB"), ("psnr_quarter", "baked dB (1/4)"),
+                               ("psnr_trained", "trained dB"),
+                               ("psnr_baked_vs_trained", "baked vs trained dB"),
+                               ("background_px_in_footprint", "holes px")]))
+    return s
+
+
+def _html_browser(table: dict) -> list[str]:
+    """Browser against reference: the plot, the rows and the screenshots."""
+    s = ["<h2>Browser against reference</h2>"]
     if table["browser_vs_reference"]:
-        s += [_img(plots, "browser_vs_reference", "Browser against reference"),
+        s += [_img(table["plots"], "browser_vs_reference", "Browser against reference"),
               _table(table["browser_vs_reference"], [("node", "node"), ("view", "view"), ("blocks", "blocks"),
                                                       ("psnr", "browser vs reference dB"),
                                                       ("psnr_browser_vs_gt", "browser vs photo dB"),
@@ -814,12 +909,22 @@ def _html(table: dict) -> str:
         if shot.get("file"):
             s.append(f'<figure><img src="{html.escape(shot["file"])}" alt="viewer screenshot">'
                      f'<figcaption>{html.escape(shot["node"])}: {html.escape(shot["name"])}</figcaption></figure>')
-    s += ["<h2>Sizes</h2>", _img(plots, "sizes", "Bytes of every node's output"),
-          f"<p>Total {_bytes(table['sizes']['total_bytes'])} over all nodes' outputs (not deduplicated)"
-          + (f"; baked blocks {_bytes(table['sizes']['bake_bytes'])}, estimated VRAM "
-             f"{_bytes(table['sizes']['bake_vram_bytes'])}" if table['sizes']['bake_bytes'] else "")
-          + ".</p>",
-          "<h2>Work&ndash;precision</h2>", "<h3>Rendering: error against samples per ray and time</h3>"]
+    return s
+
+
+def _html_sizes(table: dict) -> list[str]:
+    """The bytes of every node's output, and of the baked blocks."""
+    return ["<h2>Sizes</h2>", _img(table["plots"], "sizes", "Bytes of every node's output"),
+            f"<p>Total {_bytes(table['sizes']['total_bytes'])} over all nodes' outputs (not deduplicated)"
+            + (f"; baked blocks {_bytes(table['sizes']['bake_bytes'])}, estimated VRAM "
+               f"{_bytes(table['sizes']['bake_vram_bytes'])}" if table['sizes']['bake_bytes'] else "")
+            + ".</p>"]
+
+
+def _html_work_precision(table: dict) -> list[str]:
+    """Work-precision of rendering (error against samples per ray and time) and of the bake."""
+    wp, plots = table["work_precision"], table["plots"]
+    s = ["<h2>Work&ndash;precision</h2>", "<h3>Rendering: error against samples per ray and time</h3>"]
     if wp["render"]:
         r0 = wp["render"][0]
         s += [f"<p>Block {html.escape(str(r0['block']))}: {r0['rays']} held-out rays re-rendered at several "
@@ -839,12 +944,16 @@ def _html(table: dict) -> str:
                                   ("psnr_baked_vs_trained", "baked vs trained dB")], {"bytes": _bytes})]
     else:
         s.append(f'<p class="absent">Bake work&ndash;precision: {NOT_IN_RUN}.</p>')
-    s += ["<h2>Nodes</h2>",
-          _table(table["nodes"], [("node", "node"), ("stage", "stage"), ("state", "state"), ("attempts", "attempts"),
-                                  ("wall_s", "compute s"), ("start_s", "start s"), ("end_s", "end s"),
-                                  ("bytes", "bytes"), ("files", "files"), ("error", "error")], {"bytes": _bytes}),
-          "</body></html>"]
-    return "\n".join(s)
+    return s
+
+
+def _html_nodes(table: dict) -> list[str]:
+    """Every node's row, and the end of the page."""
+    return ["<h2>Nodes</h2>",
+            _table(table["nodes"], [("node", "node"), ("stage", "stage"), ("state", "state"), ("attempts", "attempts"),
+                                    ("wall_s", "compute s"), ("start_s", "start s"), ("end_s", "end s"),
+                                    ("bytes", "bytes"), ("files", "files"), ("error", "error")], {"bytes": _bytes}),
+            "</body></html>"]
 
 
 # --------------------------------------------------------------------------------------- entry

@@ -1,4 +1,4 @@
-"""DESIGN §11 end to end: every bad input given to ``python -m orchestrator run`` is a one-line error
+"""docs/design.md §13 end to end: every bad input given to ``python -m orchestrator run`` is a one-line error
 naming the file, key or value, a non-zero exit (2), and NOTHING written to the store.
 
 How (orchestrator/dag.py, orchestrator/cli.py): a user's dataset is hashed without being stored,
@@ -587,7 +587,7 @@ def test_full_or_read_only_disk_is_one_line_naming_the_store(name, rc, tmp_path,
     path given is wrong, exit 2): one line naming the store, the store unchanged."""
     import errno
 
-    from orchestrator import store as storemod
+    from orchestrator.store import backends
 
     code = getattr(errno, name)
     before = _earlier_store(tmp_path)
@@ -595,7 +595,7 @@ def test_full_or_read_only_disk_is_one_line_naming_the_store(name, rc, tmp_path,
     def no_space(self):
         raise OSError(code, os.strerror(code))
 
-    monkeypatch.setattr(storemod._LocalIO, "new_temp", no_space)
+    monkeypatch.setattr(backends.LocalIO, "new_temp", no_space)
     cfg = colmap_config(tmp_path, tmp_path / "nowhere")
     got, out, err = run_inprocess(cfg, capsys)
     assert got == rc, out + err

@@ -77,7 +77,7 @@ def test_polyline_skips_the_contraction_jump():
     d = torch.tensor([[0.0, 1.0, 0.0]], dtype=torch.float64)
     t0, t1 = torch.tensor([0.0]), torch.tensor([40.0])
     ta, tb, ca, cb, wa, wb, cum = br._polyline(o, d, t0.double(), t1.double())
-    # reference: fine samples of contract(x(t)) (none exactly on the tie, where DESIGN's formula
+    # reference: fine samples of contract(x(t)) (none exactly on the tie, where the contraction's formula
     # gives a corner point), summing the steps that do not cross a region boundary
     ts = torch.linspace(0, 40, 400001, dtype=torch.float64) + 1.234e-6
     c = contract(o + ts[:, None] * d)

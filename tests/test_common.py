@@ -135,3 +135,26 @@ def test_check_inputs_names_the_missing_and_the_unknown():
         check_inputs({"scene": 1, "blocks": 2}, "package", ["scene"], ["mlp"], prefixes=["block:"])
     with pytest.raises(BadInput, match="unknown input 'child:x'"):  # a prefix of another stage
         check_inputs({"scene": 1, "child:x": 2}, "train_block", ["scene"])
+
+
+def test_save_tensors_is_deterministic_and_readable(tmp_path):
+    # safetensors writes its metadata map in hash order: the bytes (and so the store digest) of
+    # the same tensors would change from process to process
+    import subprocess
+    import sys
+
+    from safetensors import safe_open
+
+    code = ("import torch, sys; from workers.common import save_tensors; "
+            "save_tensors(sys.argv[1], {'b': torch.arange(3.0), 'a': torch.ones(2, 2)}, "
+            "{'format': 'x/1', 'block': 'L0_0_0', 'zeta': 'z', 'alpha': 'a'})")
+    outs = []
+    for i in range(4):
+        p = tmp_path / f"{i}.safetensors"
+        subprocess.run([sys.executable, "-c", code, str(p)], check=True)
+        outs.append(p.read_bytes())
+    assert len(set(outs)) == 1
+    with safe_open(str(tmp_path / "0.safetensors"), framework="pt") as f:
+        assert f.metadata() == {"format": "x/1", "block": "L0_0_0", "zeta": "z", "alpha": "a"}
+        assert f.get_tensor("b").tolist() == [0.0, 1.0, 2.0]
+        assert f.get_tensor("a").shape == (2, 2)

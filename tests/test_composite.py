@@ -1,7 +1,7 @@
 """citymath.composite: several submodels rendered with block-based volume rendering.
 
 Checked against full volume rendering of the union of the blocks' owned samples (the derivation of
-DESIGN §4 is the thing under test), ownership (half-open, one owner per sample), the per-ray order
+docs/design.md §5.1 is the thing under test), ownership (half-open, one owner per sample), the per-ray order
 (against the geometric crossing order and against geometry.visibility_order), the seam and inside
 masks, the MLP mixture and gradients."""
 
@@ -36,7 +36,7 @@ def tiny_model(seed: int) -> SubModel:
     torch.manual_seed(seed)
     m = SubModel(TINY, occupancy_resolution=8, step=4.0 / 48)
     m.occupancy.seed[:] = True  # every cell occupied: no culling
-    m.occupancy._refresh()
+    m.occupancy.refresh()
     m.eval()
     return m
 

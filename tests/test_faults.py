@@ -1,4 +1,4 @@
-"""Fault tolerance on a real two-node Ray cluster on loopback (DESIGN §6, §7).
+"""Fault tolerance on a real two-node Ray cluster on loopback (docs/design.md §9, §10).
 
 A head (1 CPU, resource ``head_node``) and a second node (2 CPUs, resource ``worker_node``) on
 127.0.0.1, token authentication on, one shared store (``store.shared: true``: both nodes see the

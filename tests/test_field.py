@@ -180,14 +180,34 @@ def test_occupancy_grid_update_seed_limit_and_state():
     assert not bool(g.lookup(p[:1]))
     g.seed_shell(1)
     assert bool(g.lookup(p[1:]))
-    g.limit = torch.zeros(8, 8, 8, dtype=torch.bool)
-    g._refresh()
+    g.set_limit(torch.zeros(8, 8, 8, dtype=torch.bool))
     assert not bool(g.occupied.any())
     g2 = OccupancyGrid(8, 0.1, threshold=0.5)
     g2.load_state_dict(g.state_dict())
     assert torch.equal(g2.density, g.density) and torch.equal(g2.seed, g.seed)
     pts = g.random_points(100, torch.Generator().manual_seed(0), occupied_only=False)
     assert pts.shape == (100, 3) and (pts.abs() <= 2).all()
+
+
+def test_occupancy_grid_prior_seed_stop_and_fixed_cells():
+    g = OccupancyGrid(8, 0.1, threshold=0.5)
+    prior = torch.zeros(8, 8, 8, dtype=torch.bool)
+    prior[4:, 4:, 4:] = True
+    inside, outside = torch.tensor([[1.0, 1.0, 1.0]]), torch.tensor([[-1.0, -1.0, -1.0]])
+    g.set_prior(prior, prior)  # the prior is occupied while the seed is used, and bounds the grid
+    assert torch.equal(g.occupied, prior) and g.use_seed
+    g.update(torch.cat([inside, outside]), torch.tensor([1e-3, 100.0]), refresh=False)
+    assert torch.equal(g.occupied, prior)  # no refresh: occupied is as it was
+    g.refresh()
+    assert bool(g.lookup(inside)) and not bool(g.lookup(outside))  # dense outside, but not in the limit
+    g.stop_seed()  # the density test alone, within the limit
+    assert not g.use_seed and not bool(g.occupied.any())
+    g.set_limit(None)
+    assert bool(g.lookup(outside)) and int(g.occupied.sum()) == 1
+    cells = torch.zeros(8, 8, 8, dtype=torch.bool)
+    cells[0, 0, 0] = True
+    g.set_occupied(cells)  # exactly these cells, whatever the density
+    assert torch.equal(g.occupied, cells)
 
 
 # ------------------------------------------------------------------------------------ rendering

@@ -306,7 +306,7 @@ def _cameras(rng, lo, hi, origin, cell, n):
 
 
 def test_manhattan_order_is_exact_on_uniform_grids():
-    """DESIGN section 4's claim, checked by brute force (it holds)."""
+    """The grid order of docs/design.md §5.3, checked by brute force (it holds)."""
     rng = np.random.default_rng(1)
     for nx, ny, cell in [(4, 4, (1.0, 1.0)), (5, 3, (2.0, 0.5)), (1, 6, (1.0, 1.0)), (6, 6, (0.7, 1.3))]:
         origin = (-1.0, 0.5)

@@ -15,8 +15,10 @@ import pytest
 import torch
 
 from conftest import aerial_world, write_capture
-from workers import ingest, lod_distill as ld, partition, refine as rf
+from orchestrator import plan as planmod
+from workers import ingest, lod_distill as ld, partition
 from workers.common import BadInput, FolderCheckpointer, parse
+from workers.submodel import load_submodel, write_submodel
 
 TINY_FIELD = dict(grid_resolution=16, triplane_resolution=16, grid_levels=2, grid_log2_hashmap_size=8,
                   grid_base_resolution=4, plane_levels=2, plane_log2_hashmap_size=8, plane_base_resolution=4,
@@ -40,13 +42,13 @@ def tiny_submodel(block, seed: int):
     m = SubModel(FieldConfig(**TINY_FIELD), occupancy_resolution=8, step=4.0 / 16,
                  meta={"block": block.id, "center": list(block.center), "scale": block.scale})
     m.occupancy.seed[:] = True
-    m.occupancy._refresh()
+    m.occupancy.refresh()
     return m
 
 
 def write_tiny(folder: Path, block, seed: int, stage="train_block") -> Path:
-    rf.write_submodel_folder(folder, tiny_submodel(block, seed), block, stage=stage, stage_version=1,
-                             metrics={"psnr": None}, recipe={}, log_lines=[{"step": 0, "wall_s": 0.0}])
+    write_submodel(folder, tiny_submodel(block, seed), block, stage=stage, stage_version=1,
+                   metrics={"psnr": None}, recipe={}, log_lines=[{"step": 0, "wall_s": 0.0}])
     return folder
 
 
@@ -87,12 +89,12 @@ def inputs_for(chain, block_id: str) -> dict:
 def test_coarse_blocks_and_graph_nodes(chain):
     part = chain["part"]
     assert [lv.level for lv in part.levels] == [0, 1]
-    cb = ld.coarse_blocks(part)
+    cb = planmod.coarse_blocks(part)
     assert cb == [{"id": "L1_0_0", "level": 1, "children": ["L0_0_0", "L0_1_0"]}]
     # the same from the partition.json dict and from the folder (what the planner has in hand)
-    assert ld.coarse_blocks(json.loads((chain["partition"] / "partition.json").read_text())) == cb
-    assert ld.coarse_blocks(chain["partition"]) == cb
-    nodes = ld.lod_nodes(part)
+    assert planmod.coarse_blocks(json.loads((chain["partition"] / "partition.json").read_text())) == cb
+    assert planmod.coarse_blocks(chain["partition"]) == cb
+    nodes = planmod.lod_nodes(part)
     assert nodes == [{"name": "lod_distill[L1_0_0]", "block": "L1_0_0", "level": 1,
                       "inputs": {"scene": "ingest", "partition": "partition", "child:L0_0_0": "train_block[L0_0_0]",
                                  "child:L0_1_0": "train_block[L0_1_0]"}}]
@@ -101,7 +103,7 @@ def test_coarse_blocks_and_graph_nodes(chain):
 def test_a_two_level_child_comes_from_lod_distill():
     p = {"blocks": [{"id": "L0_0_0", "level": 0, "children": []}, {"id": "L1_0_0", "level": 1, "children": ["L0_0_0"]},
                     {"id": "L2_0_0", "level": 2, "children": ["L1_0_0"]}]}
-    nodes = ld.lod_nodes(p)
+    nodes = planmod.lod_nodes(p)
     assert [n["name"] for n in nodes] == ["lod_distill[L1_0_0]", "lod_distill[L2_0_0]"]  # level by level
     assert nodes[1]["inputs"]["child:L1_0_0"] == "lod_distill[L1_0_0]"
 
@@ -109,7 +111,7 @@ def test_a_two_level_child_comes_from_lod_distill():
 def test_one_block_scene_builds_no_level(one_block, tmp_path):
     part = one_block["part"]
     assert len(part.blocks) == 1 and len(part.levels) == 1
-    assert ld.coarse_blocks(part) == [] and ld.lod_nodes(part) == []
+    assert planmod.coarse_blocks(part) == [] and planmod.lod_nodes(part) == []
     with pytest.raises(BadInput, match="without children"):
         ld.run(ld.Recipe(block="L0_0_0", **FAST), {"scene": one_block["scene"], "partition": one_block["partition"]},
                tmp_path / "o")
@@ -161,8 +163,6 @@ def test_teacher_values_shift_density_into_the_coarse_frame(chain):
 
 
 def test_run_writes_a_submodel_folder_that_loads(chain, tmp_path):
-    from workers.train_block import load_submodel
-
     out = tmp_path / "L1"
     m = ld.run(parse(ld.Recipe, {"block": "L1_0_0", **FAST}, "lod"), inputs_for(chain, "L1_0_0"), out,
                log=lambda s: None)

@@ -25,13 +25,22 @@ def test_psnr_values_and_mask():
     a = torch.zeros(4, 4, 3)
     b = torch.full((4, 4, 3), 0.1)
     assert abs(metrics.psnr(a, b) - 20.0) < 1e-5
-    assert metrics.psnr(a, a) == math.inf
+    assert metrics.psnr(a, a) == 100.0  # the one floor: metrics.MSE_FLOOR
     m = torch.zeros(4, 4, dtype=torch.bool)
     m[0, 0] = True
     c = b.clone()
     c[1:, :] = 0.9
     assert abs(metrics.psnr(a, c, m) - 20.0) < 1e-5
     assert math.isnan(metrics.psnr(a, b, torch.zeros(4, 4, dtype=torch.bool)))
+
+
+def test_one_psnr_floor():
+    assert metrics.mse_to_psnr(0.01) == 20.0
+    assert metrics.mse_to_psnr(0.0) == metrics.mse_to_psnr(metrics.MSE_FLOOR / 10) == 100.0
+    assert math.isnan(metrics.mse_to_psnr(math.nan))
+    a = np.full((2, 3), 0.25)
+    assert metrics.psnr_np(a, a) == metrics.psnr(torch.as_tensor(a), torch.as_tensor(a)) == 100.0
+    assert metrics.psnr_np(a, a + 1.0) == metrics.mse_to_psnr(0.75 ** 2)  # clipped to [0, 1] first
 
 
 def test_ssim_identity_noise_and_mask():

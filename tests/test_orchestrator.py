@@ -161,7 +161,9 @@ def test_browser_check_on_without_chromium_is_one_line_and_writes_nothing(tmp_pa
     assert len(lines) == 1 and "browser_check: on, but" in lines[0] and "no-chromium not found" in lines[0]
     assert not (tmp_path / "store").exists()
     cfg, base = config.load(tiny_config(tmp_path, browser_check="auto"))
-    assert planmod.build(cfg, base).nodes  # auto: no refusal (the check is left out at expansion)
+    plan = planmod.build(cfg, base)  # auto: no refusal; whether the check runs is decided at expansion
+    assert [n.name for n in plan.nodes] == ["synth", "ingest", "partition"]
+    assert not any(x["what"] == "viewer_check" for x in plan.left_out)
 
 
 # ------------------------------------------------------------- the cost model's scheduler (D5)
@@ -237,3 +239,27 @@ def test_makespan_matches_the_reference_scheduler_on_random_dags():
             want, got = [], []
             assert costmodel.makespan(tasks, n, trace=got) == _reference_makespan(tasks, n, want)
             assert got == want
+
+
+# ------------------------------------------------------------------------ the graph's shape (plan)
+
+def test_plan_names_every_node_and_wires_the_submodels():
+    from orchestrator.costmodel import BlockLoad, graph_nodes
+
+    cfg, base = config.load(TINY)
+    three = [BlockLoad("L0_0_0", 0, 1.0), BlockLoad("L0_1_0", 0, 1.0), BlockLoad("L1_0_0", 1, 1.0, ("L0_0_0", "L0_1_0"))]
+    plan = graph_nodes(cfg, three, base)
+    for n in plan.nodes:
+        assert n.stage in planmod.STAGES and n.name == planmod.node_name(n.stage, n.block)
+    assert [n.stage for n in plan.nodes] == sorted((n.stage for n in plan.nodes), key=planmod.STAGES.index)
+    # refined: every bake reads its block of the refine model set, package scores against the same
+    assert plan.node("bake[L1_0_0]").inputs["submodel"] == "refine/blocks/L1_0_0"
+    assert plan.node("package").inputs["submodel:L0_1_0"] == "refine/blocks/L0_1_0"
+    assert plan.node("package").inputs["mlp"] == "refine"
+    assert plan.node("lod_distill[L1_0_0]").inputs["child:L0_1_0"] == "train_block[L0_1_0]"
+    # one block: no refine, the bake reads what train_block wrote
+    one = graph_nodes(cfg, [BlockLoad("L0_0_0", 0, 1.0)], base)
+    assert planmod.REFINE not in {n.stage for n in one.nodes}
+    assert any(x["what"] == planmod.REFINE and "one block" in x["reason"] for x in one.left_out)
+    assert one.node("bake[L0_0_0]").inputs["submodel"] == "train_block[L0_0_0]"
+    assert "mlp" not in one.node("package").inputs

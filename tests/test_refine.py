@@ -5,14 +5,17 @@ after with the seam error, checkpoints, bad input. Tiny untrained submodels (tes
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
 import torch
 
+from orchestrator import plan as planmod
 from test_lod_distill import build_chain
-from workers import lod_distill as ld, refine as rf
+from workers import refine as rf
 from workers.common import BadInput, FolderCheckpointer, parse
+from workers.submodel import load_submodel, submodel_folder
 
 FAST = dict(mlp_steps=3, mlp_pool=128, mlp_batch=64, steps=2, rays_per_batch=64, eval_max_views=1, eval_scale=0.5,
             ckpt_every=0)
@@ -56,38 +59,38 @@ def refined(chain, tmp_path_factory):
 
 def test_one_block_scene_runs_no_joint_stage(one_block, tmp_path):
     part = one_block["part"]
-    ok, why = rf.needs_refine(part)
+    ok, why = planmod.needs_refine(part)
     assert not ok and "one block" in why
-    assert rf.needs_refine(one_block["partition"]) == (ok, why)  # folder and dict forms agree
-    assert rf.needs_refine(json.loads((one_block["partition"] / "partition.json").read_text())) == (ok, why)
-    assert ld.coarse_blocks(part) == []
+    assert planmod.needs_refine(one_block["partition"]) == (ok, why)  # folder and dict forms agree
+    assert planmod.needs_refine(json.loads((one_block["partition"] / "partition.json").read_text())) == (ok, why)
+    assert planmod.coarse_blocks(part) == []
     with pytest.raises(BadInput, match="refine is not needed"):
         rf.run(parse(rf.Recipe, FAST, "refine"), inputs_of(one_block), tmp_path / "o", log=lambda s: None)
     # the one block's train_block folder is what bake uses
-    assert rf.submodel_folder(one_block["models"]["L0_0_0"], "L0_0_0") == one_block["models"]["L0_0_0"]
+    assert submodel_folder(one_block["models"]["L0_0_0"], "L0_0_0") == one_block["models"]["L0_0_0"]
 
 
 def test_needs_refine_and_inputs(chain):
-    ok, why = rf.needs_refine(chain["part"])
+    ok, why = planmod.needs_refine(chain["part"])
     assert ok and "2 level-0 blocks" in why
-    assert not rf.needs_refine({"blocks": [{"id": "L0_0_0", "level": 0}, {"id": "L1_0_0", "level": 1}]})[0]
-    assert rf.refine_inputs(chain["part"]) == {"scene": "ingest", "partition": "partition",
-                                               "model:L0_0_0": "train_block[L0_0_0]",
-                                               "model:L0_1_0": "train_block[L0_1_0]",
-                                               "model:L1_0_0": "lod_distill[L1_0_0]"}
+    assert not planmod.needs_refine({"blocks": [{"id": "L0_0_0", "level": 0}, {"id": "L1_0_0", "level": 1}]})[0]
+    assert planmod.refine_inputs(chain["part"]) == {"scene": "ingest", "partition": "partition",
+                                                    "model:L0_0_0": "train_block[L0_0_0]",
+                                                    "model:L0_1_0": "train_block[L0_1_0]",
+                                                    "model:L1_0_0": "lod_distill[L1_0_0]"}
 
 
 def test_submodel_folder(refined, chain, tmp_path):
     out, _ = refined
-    assert rf.submodel_folder(out, "L0_1_0") == out / "blocks" / "L0_1_0"
+    assert submodel_folder(out, "L0_1_0") == out / "blocks" / "L0_1_0"
     with pytest.raises(BadInput, match="no block 'L7_0_0'"):
-        rf.submodel_folder(out, "L7_0_0")
+        submodel_folder(out, "L7_0_0")
     with pytest.raises(BadInput, match="name the block"):
-        rf.submodel_folder(out)
+        submodel_folder(out)
     with pytest.raises(BadInput, match="expected 'L0_1_0'"):
-        rf.submodel_folder(chain["models"]["L0_0_0"], "L0_1_0")
+        submodel_folder(chain["models"]["L0_0_0"], "L0_1_0")
     with pytest.raises(BadInput, match="neither a submodel folder"):
-        rf.submodel_folder(tmp_path)
+        submodel_folder(tmp_path)
 
 
 # ------------------------------------------------------------------------------------ the stage
@@ -95,8 +98,6 @@ def test_submodel_folder(refined, chain, tmp_path):
 
 def test_model_set_layout_and_shared_mlp(refined, chain):
     from safetensors.torch import load_file
-
-    from workers.train_block import load_submodel
 
     out, _ = refined
     assert sorted(p.name for p in out.iterdir()) == ["blocks", "deferred_mlp.json", "deferred_mlp.safetensors",
@@ -171,3 +172,37 @@ def test_bad_inputs(chain, tmp_path, capsys):
     assert rf.main(["--scene", str(chain["scene"]), "--partition", str(chain["partition"]), "--out",
                     str(tmp_path / "cli")]) == 2
     assert "no submodel for block" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("damage, needle", [
+    ("truncated", "{id}.npz: cannot read the block's pixel masks"),
+    ("missing camera", "{id}.npz: no mask 'cam_{k}' for camera "),
+    ("short", r"{id}.npz:cam_{k}: mask has 8 bits, expected"),
+])
+def test_a_damaged_mask_is_one_bad_input_naming_the_file(chain, tmp_path, damage, needle):
+    """One failure policy for the partition's masks (workers.rays.BlockMasks), in every training stage."""
+    from workers import lod_distill as ld
+
+    part = tmp_path / "part"
+    shutil.copytree(chain["partition"], part)
+    fine, coarse = chain["part"].block("L0_0_0"), chain["part"].block("L1_0_0")
+    for b in (fine, coarse):
+        path = part / "masks" / f"{b.id}.npz"
+        if damage == "truncated":
+            path.write_bytes(path.read_bytes()[:40])
+            continue
+        with np.load(path) as z:
+            masks = {k: z[k] for k in z.files}
+        key = f"cam_{b.cameras[0]}"
+        if damage == "missing camera":
+            del masks[key]
+        else:
+            masks[key] = masks[key][:1]
+        np.savez(path, **masks)
+    with pytest.raises(BadInput, match=needle.format(id=fine.id, k=fine.cameras[0])):
+        rf.run(parse(rf.Recipe, FAST, "refine"), {**inputs_of(chain), "partition": part}, tmp_path / "r",
+               log=lambda s: None)
+    with pytest.raises(BadInput, match=needle.format(id=coarse.id, k=coarse.cameras[0])):
+        ld.run(ld.Recipe(block=coarse.id, steps=1), {"scene": chain["scene"], "partition": part,
+                                                     **{f"child:{c}": chain["models"][c] for c in coarse.children}},
+               tmp_path / "l", log=lambda s: None)

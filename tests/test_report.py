@@ -196,10 +196,16 @@ def test_plots_from_synthetic_numbers(tmp_path):
     """The bake and browser plots (and the absent cases) without a run that has those stages."""
     sweep = [{"block": "L0_0_0", "S": s, "T": 2 * s, "bytes": 1000 * s ** 2, "psnr_baked_vs_trained": 20 + 3 * k}
              for k, s in enumerate((16, 32, 64))]
-    assert _check_png(report.plot_bake_work_precision(sweep, tmp_path / "b.png"))
+    out = report.plot_bake_work_precision(sweep, tmp_path / "b.png")
+    assert out == tmp_path / "b.png"
+    w, h = _check_png(out)
+    assert w > 100 and h > 100
     assert report.plot_bake_work_precision([], tmp_path / "none.png") is None
     table = {"browser_vs_reference": [{"node": "package", "view": "v0", "psnr": 41.5}, {"view": "v1", "psnr": 38.0}]}
-    assert _check_png(report.plot_browser(table, tmp_path / "w.png"))
+    out = report.plot_browser(table, tmp_path / "w.png")
+    assert out == tmp_path / "w.png"
+    w, h = _check_png(out)
+    assert w > 100 and h > 100
     assert report.plot_browser({"browser_vs_reference": None}, tmp_path / "n.png") is None
     assert not (tmp_path / "none.png").exists() and not (tmp_path / "n.png").exists()
 

@@ -29,9 +29,9 @@ PICKLE_MODULES = {"pickle", "_pickle", "cPickle", "dill", "cloudpickle", "joblib
 SAFE_LOADERS = {"SafeLoader", "CSafeLoader"}
 
 
-def python_files():
+def python_files(root: Path = ROOT):
     for top in SCANNED:
-        for p in sorted((ROOT / top).rglob("*.py")):
+        for p in sorted((root / top).rglob("*.py")):
             if "__pycache__" not in p.parts:
                 yield p
 
@@ -58,8 +58,8 @@ def _is_const(node, value) -> bool:
     return isinstance(node, ast.Constant) and node.value is value
 
 
-def scan(path: Path) -> list[str]:
-    rel = path.relative_to(ROOT).as_posix()
+def scan(path: Path, root: Path = ROOT) -> list[str]:
+    rel = path.relative_to(root).as_posix()
     is_test = rel.startswith("tests/")
     tree = ast.parse(path.read_text(), filename=rel)
     bad = []
@@ -117,13 +117,16 @@ def test_the_scanner_catches_what_it_must(tmp_path):
         yaml.load(open("c.yaml"), Loader=yaml.FullLoader)
         yaml.unsafe_load("x")
     """)
-    f = ROOT / "orchestrator" / "_scan_probe_do_not_commit.py"
+    # a copy of the scanned tree with the probe in it: the scan finds the probe's 11 and nothing else
+    copy = tmp_path / "repo"
+    for p in python_files():
+        dest = copy / p.relative_to(ROOT)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        dest.write_bytes(p.read_bytes())
+    f = copy / "orchestrator" / "scan_probe.py"
     f.write_text(src)
-    try:
-        found = scan(f)
-    finally:
-        f.unlink()
-    assert len(found) == 11, found
+    found = [b for p in python_files(copy) for b in scan(p, copy)]
+    assert len(found) == 11 and all(b.startswith("orchestrator/scan_probe.py:") for b in found), found
     ok = textwrap.dedent("""
         import numpy as np, torch, yaml
         torch.load("m.pt", weights_only=True)
@@ -132,10 +135,7 @@ def test_the_scanner_catches_what_it_must(tmp_path):
         s = "import pickle; torch.load(x)"  # strings do not count
     """)
     f.write_text(ok)
-    try:
-        assert scan(f) == []
-    finally:
-        f.unlink()
+    assert scan(f, copy) == []
 
 
 def test_no_pickle_and_safe_yaml_everywhere():
@@ -281,7 +281,7 @@ from orchestrator import cli, config
 import ray
 
 cfg, base = config.load(sys.argv[1])
-cli._connect(cfg, "local")          # exactly what `python -m orchestrator run` does locally
+cli.connect(cfg, "local")           # exactly what `python -m orchestrator run` does locally
 node = ray._private.worker.global_worker.node
 url = "http://" + node.address_info["webui_url"]
 token = (Path.home() / ".ray" / "auth_token").read_text().strip()

@@ -620,8 +620,8 @@ def test_check_shared(tmp_path, monkeypatch):
         with pytest.raises(StoreNotShared, match="shared=True"):
             local.check_shared(2)
     Store(tmp_path / "s", shared=True).check_shared(8)
-    import orchestrator.store as store_mod
-    monkeypatch.setattr(store_mod, "_mount_fstype", lambda path: "nfs4")
+    import orchestrator.store.core as store_core
+    monkeypatch.setattr(store_core, "_mount_fstype", lambda path: "nfs4")
     assert not local.is_node_local()
     local.check_shared(8)
 

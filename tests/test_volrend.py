@@ -70,7 +70,7 @@ def _packed(seed, n_rays, max_samples, n_blocks, regime, channels=3):
 
 
 def _reference(sigma, delta, values, ray, n_rays):
-    """Naive float64 per-ray loop of DESIGN section 4 (from the float32 inputs, cast exactly)."""
+    """Naive float64 per-ray loop of docs/design.md §5.1 (from the float32 inputs, cast exactly)."""
     sigma, delta, values = (x.double().numpy() for x in (sigma, delta, values))
     ray = ray.numpy()
     out = np.zeros((n_rays, values.shape[1]))
@@ -279,7 +279,7 @@ def test_thousands_of_samples_per_ray():
     cb, ab = blend_blocks(ck, ak, order)
     _close(cb, c_ref)
     _close(ab, a_ref)
-    # the running product the DESIGN forbids is much worse there
+    # the running product that docs/design.md §4.1 rules out is much worse there
     alpha = alpha_from_density(sigma, delta).reshape(n_rays, m)
     t_prod = torch.cat([torch.ones(n_rays, 1), torch.cumprod(1 - alpha, 1)[:, :-1]], 1)
     c_prod = ((t_prod * alpha)[..., None] * values.reshape(n_rays, m, 7)).double().sum(1)

@@ -1,4 +1,4 @@
-// Loading baked blocks (MERF file set, see shared/MERF_FORMAT.md and workers/bake.py) and the
+// Loading baked blocks (MERF file set, see docs/format.md and workers/bake.py) and the
 // GPU-memory-bounded LRU cache of resident blocks.
 
 import { decodePNG } from './png.js';

@@ -20,6 +20,10 @@ function compile(gl, type, src, name) {
   return s;
 }
 
+function colorAttachments(gl) {
+  return [gl.COLOR_ATTACHMENT0, gl.COLOR_ATTACHMENT1, gl.COLOR_ATTACHMENT2, gl.COLOR_ATTACHMENT3];
+}
+
 function program(gl, vs, fs, name) {
   const p = gl.createProgram();
   gl.attachShader(p, compile(gl, gl.VERTEX_SHADER, vs, name + ' (vertex)'));
@@ -277,14 +281,25 @@ export class Renderer {
    * final float image in the final target.
    */
   render(cam, draws, opts) {
-    const gl = this.gl;
     const { width: w, height: h } = cam.K;
     if (this.canvas.width !== w || this.canvas.height !== h) { this.canvas.width = w; this.canvas.height = h; }
     const tg = this._ensureTargets(w, h);
     const st = opts.settings;
     const jitter = opts.jitter || [0, 0];
     const perBlock = opts.mlpMode === 'per_block' && !!this.mlpDims;
-    const C = [gl.COLOR_ATTACHMENT0, gl.COLOR_ATTACHMENT1, gl.COLOR_ATTACHMENT2, gl.COLOR_ATTACHMENT3];
+    const indexed = this._beginBlockPass(tg, w, h, perBlock);
+    this._blockPassUniforms(cam, st, opts, jitter, perBlock, tg);
+    draws.forEach((dr, k) => this._drawBlock(dr, k, cam, st, tg, perBlock, indexed));
+    this._endBlockPass(indexed);
+    this._finalPass(cam, tg, st, opts, jitter, perBlock);
+    if (opts.toCanvas !== false) this.present();
+  }
+
+  /** Clear the accumulation targets and set up front-to-back blending; returns whether the
+   * dominance attachment is excluded from blending per attachment (OES_draw_buffers_indexed). */
+  _beginBlockPass(tg, w, h, perBlock) {
+    const gl = this.gl;
+    const C = colorAttachments(gl);
     gl.bindVertexArray(this.vao);
     gl.viewport(0, 0, w, h);
     gl.disable(gl.DEPTH_TEST);
@@ -307,6 +322,12 @@ export class Renderer {
     const indexed = perBlock && this.extIndexed;
     if (indexed) this.extIndexed.disableiOES(gl.BLEND, 3);
     gl.drawBuffers(perBlock && indexed ? C : [C[0], C[1], C[2], gl.NONE]);
+    return indexed;
+  }
+
+  /** The block program and the uniforms every block of the frame shares. */
+  _blockPassUniforms(cam, st, opts, jitter, perBlock, tg) {
+    const gl = this.gl;
     const bp = this.blockProg, u = bp.u;
     gl.useProgram(bp.p);
     this._cameraUniforms(u, cam, jitter);
@@ -321,71 +342,90 @@ export class Renderer {
     const units = { uPlaneRGBD: 0, uPlaneFeat: 1, uAtlasRGBD: 2, uAtlasFeat: 3, uIndex: 4, uDomPrev: 10 };
     for (const [k, v] of Object.entries(units)) gl.uniform1i(u[k], v);
     for (let l = 0; l < 5; l++) gl.uniform1i(u[`uOcc[${l}]`], 5 + l);
+    this._bind(10, gl.TEXTURE_2D, perBlock ? tg.domPrev : this.dummy.tex2d);
+  }
+
+  _bind(unit, target, tex) {
+    const gl = this.gl;
+    gl.activeTexture(gl.TEXTURE0 + unit);
+    gl.bindTexture(target, tex);
+  }
+
+  /** Ray-march draw `k` (block `dr`) into the accumulation targets: its frame, textures, draw. */
+  _drawBlock(dr, k, cam, st, tg, perBlock, indexed) {
+    const gl = this.gl;
+    const C = colorAttachments(gl);
+    const u = this.blockProg.u;
     const c = cam.center;
-    const bind = (unit, target, tex) => { gl.activeTexture(gl.TEXTURE0 + unit); gl.bindTexture(target, tex); };
-    bind(10, gl.TEXTURE_2D, perBlock ? tg.domPrev : this.dummy.tex2d);
-    draws.forEach((dr, k) => {
-      const g = dr.gpu, p = g.params, s = dr.scale;
-      gl.uniform3f(u.uOrigin, (c[0] - dr.center[0]) * s, (c[1] - dr.center[1]) * s, (c[2] - dr.center[2]) * s);
-      gl.uniform1f(u.uScale, s);
-      const lb = (v, i) => (Number.isFinite(v) ? (v - dr.center[i]) * s : (v < 0 ? -BIG : BIG));
-      gl.uniform4f(u.uBox, lb(dr.clip[0], 0), lb(dr.clip[1], 0), lb(dr.clip[2], 1), lb(dr.clip[3], 1));
-      const R = p.T > 0 ? p.T : p.S;
-      gl.uniform1f(u.uVoxel, 4 / R);
-      gl.uniform1f(u.uStep, 4 / R / (st.step_mult || 1));
-      gl.uniform1i(u.uHasPlanes, p.T > 0 ? 1 : 0);
-      gl.uniform1i(u.uHasGrid, p.S > 0 ? 1 : 0);
-      gl.uniform1f(u.uTriRes, p.T);
-      gl.uniform1f(u.uSparseVoxel, p.S > 0 ? 4 / p.S : 1);
-      gl.uniform1f(u.uBlockSize, p.B);
-      gl.uniform1f(u.uIndexRes, p.N || 1);
-      if (p.S > 0) gl.uniform3f(u.uAtlasSize, p.atlas[0], p.atlas[1], p.atlas[2]);
-      gl.uniform2f(u.uRangeDensity, p.rangeDensity[0], p.rangeDensity[1]);
-      gl.uniform2f(u.uRangeFeatures, p.rangeFeatures[0], p.rangeFeatures[1]);
-      gl.uniform1f(u.uDrawIndex, k);
-      const tint = dr.tint || [0, 0, 0, 0];
-      gl.uniform4f(u.uTint, tint[0], tint[1], tint[2], tint[3]);
-      bind(0, gl.TEXTURE_2D_ARRAY, g.planeRGBD || this.dummy.planes);
-      bind(1, gl.TEXTURE_2D_ARRAY, g.planeFeat || this.dummy.planes);
-      bind(2, gl.TEXTURE_3D, g.atlasRGBD || this.dummy.atlas);
-      bind(3, gl.TEXTURE_3D, g.atlasFeat || this.dummy.atlas);
-      bind(4, gl.TEXTURE_3D, g.index || this.dummy.index);
-      const occSize = [], occCell = [];
-      for (let l = 0; l < 5; l++) {
-        const o = g.occ[l];
-        bind(5 + l, gl.TEXTURE_3D, o ? o.tex : this.dummy.occ);
-        occSize.push(o ? o.v : 1, o ? o.v : 1, o ? o.v : 1);
-        occCell.push(o ? (4 / R) * o.f : 4);
-      }
-      gl.uniform3iv(u.uOccSize, new Int32Array(occSize));
-      gl.uniform1fv(u.uOccCell, new Float32Array(occCell));
-      gl.uniform1i(u.uNumOcc, g.occ.length);
-      if (perBlock && k > 0) {
-        // the dominance update reads the state before this block: copy attachment 3
-        gl.bindFramebuffer(gl.READ_FRAMEBUFFER, tg.fbAccum);
-        gl.readBuffer(gl.COLOR_ATTACHMENT3);
-        gl.bindFramebuffer(gl.DRAW_FRAMEBUFFER, tg.fbDomPrev);
-        gl.blitFramebuffer(0, 0, w, h, 0, 0, w, h, gl.COLOR_BUFFER_BIT, gl.NEAREST);
-        gl.bindFramebuffer(gl.FRAMEBUFFER, tg.fbAccum);
-        gl.readBuffer(gl.COLOR_ATTACHMENT0);
-      }
-      if (perBlock && !indexed) {
-        // no per-attachment blend state: draw the blended targets, then the dominance alone
-        gl.drawBuffers([C[0], C[1], C[2], gl.NONE]);
-        gl.enable(gl.BLEND);
-        gl.drawArrays(gl.TRIANGLES, 0, 3);
-        gl.drawBuffers([gl.NONE, gl.NONE, gl.NONE, C[3]]);
-        gl.disable(gl.BLEND);
-        gl.drawArrays(gl.TRIANGLES, 0, 3);
-        gl.enable(gl.BLEND);
-      } else {
-        gl.drawArrays(gl.TRIANGLES, 0, 3);
-      }
-    });
+    const g = dr.gpu, p = g.params, s = dr.scale;
+    const { width: w, height: h } = cam.K;
+    gl.uniform3f(u.uOrigin, (c[0] - dr.center[0]) * s, (c[1] - dr.center[1]) * s, (c[2] - dr.center[2]) * s);
+    gl.uniform1f(u.uScale, s);
+    const lb = (v, i) => (Number.isFinite(v) ? (v - dr.center[i]) * s : (v < 0 ? -BIG : BIG));
+    gl.uniform4f(u.uBox, lb(dr.clip[0], 0), lb(dr.clip[1], 0), lb(dr.clip[2], 1), lb(dr.clip[3], 1));
+    const R = p.T > 0 ? p.T : p.S;
+    gl.uniform1f(u.uVoxel, 4 / R);
+    gl.uniform1f(u.uStep, 4 / R / (st.step_mult || 1));
+    gl.uniform1i(u.uHasPlanes, p.T > 0 ? 1 : 0);
+    gl.uniform1i(u.uHasGrid, p.S > 0 ? 1 : 0);
+    gl.uniform1f(u.uTriRes, p.T);
+    gl.uniform1f(u.uSparseVoxel, p.S > 0 ? 4 / p.S : 1);
+    gl.uniform1f(u.uBlockSize, p.B);
+    gl.uniform1f(u.uIndexRes, p.N || 1);
+    if (p.S > 0) gl.uniform3f(u.uAtlasSize, p.atlas[0], p.atlas[1], p.atlas[2]);
+    gl.uniform2f(u.uRangeDensity, p.rangeDensity[0], p.rangeDensity[1]);
+    gl.uniform2f(u.uRangeFeatures, p.rangeFeatures[0], p.rangeFeatures[1]);
+    gl.uniform1f(u.uDrawIndex, k);
+    const tint = dr.tint || [0, 0, 0, 0];
+    gl.uniform4f(u.uTint, tint[0], tint[1], tint[2], tint[3]);
+    this._bind(0, gl.TEXTURE_2D_ARRAY, g.planeRGBD || this.dummy.planes);
+    this._bind(1, gl.TEXTURE_2D_ARRAY, g.planeFeat || this.dummy.planes);
+    this._bind(2, gl.TEXTURE_3D, g.atlasRGBD || this.dummy.atlas);
+    this._bind(3, gl.TEXTURE_3D, g.atlasFeat || this.dummy.atlas);
+    this._bind(4, gl.TEXTURE_3D, g.index || this.dummy.index);
+    const occSize = [], occCell = [];
+    for (let l = 0; l < 5; l++) {
+      const o = g.occ[l];
+      this._bind(5 + l, gl.TEXTURE_3D, o ? o.tex : this.dummy.occ);
+      occSize.push(o ? o.v : 1, o ? o.v : 1, o ? o.v : 1);
+      occCell.push(o ? (4 / R) * o.f : 4);
+    }
+    gl.uniform3iv(u.uOccSize, new Int32Array(occSize));
+    gl.uniform1fv(u.uOccCell, new Float32Array(occCell));
+    gl.uniform1i(u.uNumOcc, g.occ.length);
+    if (perBlock && k > 0) {
+      // the dominance update reads the state before this block: copy attachment 3
+      gl.bindFramebuffer(gl.READ_FRAMEBUFFER, tg.fbAccum);
+      gl.readBuffer(gl.COLOR_ATTACHMENT3);
+      gl.bindFramebuffer(gl.DRAW_FRAMEBUFFER, tg.fbDomPrev);
+      gl.blitFramebuffer(0, 0, w, h, 0, 0, w, h, gl.COLOR_BUFFER_BIT, gl.NEAREST);
+      gl.bindFramebuffer(gl.FRAMEBUFFER, tg.fbAccum);
+      gl.readBuffer(gl.COLOR_ATTACHMENT0);
+    }
+    if (perBlock && !indexed) {
+      // no per-attachment blend state: draw the blended targets, then the dominance alone
+      gl.drawBuffers([C[0], C[1], C[2], gl.NONE]);
+      gl.enable(gl.BLEND);
+      gl.drawArrays(gl.TRIANGLES, 0, 3);
+      gl.drawBuffers([gl.NONE, gl.NONE, gl.NONE, C[3]]);
+      gl.disable(gl.BLEND);
+      gl.drawArrays(gl.TRIANGLES, 0, 3);
+      gl.enable(gl.BLEND);
+    } else {
+      gl.drawArrays(gl.TRIANGLES, 0, 3);
+    }
+  }
+
+  _endBlockPass(indexed) {
+    const gl = this.gl;
     gl.disable(gl.BLEND);
     if (indexed) this.extIndexed.enableiOES(gl.BLEND, 3);
     gl.disable(gl.BLEND);
-    // final pass into the float target
+  }
+
+  /** The deferred-MLP pass from the accumulation targets into the float target. */
+  _finalPass(cam, tg, st, opts, jitter, perBlock) {
+    const gl = this.gl;
     const fp = this.finalProg, fu = fp.u;
     gl.bindFramebuffer(gl.FRAMEBUFFER, tg.fbFinal);
     gl.drawBuffers([gl.COLOR_ATTACHMENT0]);
@@ -410,7 +450,6 @@ export class Renderer {
     gl.bindTexture(gl.TEXTURE_2D, this.mlpTex || this.dummy.tex2d);
     gl.uniform1i(fu.uW, 4);
     gl.drawArrays(gl.TRIANGLES, 0, 3);
-    if (opts.toCanvas !== false) this.present();
   }
 
   /** Copy the final float image to the canvas (8-bit, clamped). */

@@ -1,10 +1,10 @@
 """Stage ``bake``: one (level, block) submodel -> a MERF-compatible web asset set + bake log.
 
-Output folder (every block is also a valid scene for MERF's own viewer; byte layout as in
-``shared/MERF_FORMAT.md``, written in MERF's *viewer* axes ``viewer = M @ training``,
+Output folder (every block is also a valid scene for MERF's own viewer; byte layout in
+docs/format.md §3, written in MERF's *viewer* axes ``viewer = M @ training``,
 ``M = [[-1,0,0],[0,0,1],[0,1,0]]``):
 
-    scene_params.json                       every key MERF's viewer reads (MERF_FORMAT section 2)
+    scene_params.json                       every key MERF's viewer reads (docs/format.md §4)
     sparse_grid_block_indices.png           RGB, width N, height N*N (row i2*N + i1, column i0), 255 = empty
     sparse_grid_rgb_and_density_NNN.png     RGBA atlas z-slices (rgb, density in A), NNN = 000 .. D-1
     sparse_grid_features_NNN.png            RGBA atlas z-slices (4 features)
@@ -15,7 +15,7 @@ Output folder (every block is also a valid scene for MERF's own viewer; byte lay
     block.json                              ours: block id, level, local frame, owned box, M, sizes
     bake_log.json                           the metrics returned by ``run`` (without the times)
 
-How (MERF's baking, GR baking.py, restated in ``shared/MERF_FORMAT.md``):
+How (after MERF's baking; docs/design.md §8.1):
 
 * Occupancy: every pixel of the block's training views (strided down to ``occupancy_max_rays``;
   not only the pixels that train the block: what a view shows of the block is baked whichever
@@ -51,7 +51,7 @@ from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
-import OpenImageIO as oiio  # before torch/pycolmap users (see DESIGN section 7)
+import OpenImageIO as oiio  # before torch/pycolmap users (docs/design.md §10.6)
 import torch
 
 from citymath import baked_render as br
@@ -136,7 +136,7 @@ class Recipe:
 
 @runtime_checkable
 class BakeSource(Protocol):
-    """What the bake needs from a trained block model (``workers.train_block.SubModel`` adapts).
+    """What the bake needs from a trained block model (:class:`SubModelSource` adapts a submodel).
 
     All coordinates are contracted points of the block's *training* (local) frame in [-2, 2]^3;
     values are pre-activation, (N, 8) in ``citymath.baked_render.CHANNELS`` order (density, rgb,
@@ -193,7 +193,7 @@ def source_field_fn(source, use_source_occupancy: bool = True, batch: int = 1 <<
 
 
 class SubModelSource:
-    """Adapter: ``workers.train_block`` submodel (``load_submodel(folder)``) -> :class:`BakeSource`.
+    """Adapter: a submodel (``workers.submodel.load_submodel(folder)``) -> :class:`BakeSource`.
 
     The submodel already has ``grid_values`` / ``plane_values`` with our conventions (plane k drops
     axis k, channels density, rgb, features, de-quantized values); this adds the resolutions, the
@@ -504,10 +504,65 @@ def bake_block(source, out: Path, recipe: Recipe, *, o_world: np.ndarray, d_worl
                eval_cameras: list | None = None) -> dict:
     """Bake ``source`` into ``out`` (see the module doc). ``o_world``, ``d_world`` (R, 3): the
     training rays for occupancy; ``owned``: world ground box (None = unbounded); ``eval_cameras``:
-    list of ``(K, c2w, width, height, image or None)`` for the baked-vs-trained metrics."""
+    list of ``(K, c2w, width, height, image or None)`` for the baked-vs-trained metrics.
+
+    The phases: :func:`bake_occupancy` (alive voxels), :func:`occupancy_grids` and
+    :func:`macroblocks`, :func:`bake_planes`, :func:`bake_atlas`, :func:`write_block`, then
+    :func:`eval_block` on the held-out views."""
     t_start = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    S, T, B, R = grid_sizes(source, recipe)
+    lo, hi = br.value_ranges(recipe.range_density, recipe.range_features)
+    center = np.asarray(source.center, dtype=np.float64)
+    scale = float(source.scale)
+    owned = tuple(owned)
+    owned_w = tuple((-math.inf if v is None else float(v)) if i % 2 == 0 else (math.inf if v is None else float(v))
+                    for i, v in enumerate(owned))
+    settings = br.RenderSettings(near=recipe.near, step_mult=recipe.step_mult, background=tuple(recipe.background))
+    metrics: dict[str, Any] = {"block": block_id, "level": level, "sparse_grid_resolution": S,
+                               "triplane_resolution": T, "data_block_size": B}
+
+    t0c = time.perf_counter()
+    alive, occ_metrics = bake_occupancy(source, recipe, o_world, d_world, owned, R, settings)
+    metrics.update(occ_metrics)
+    metrics["time_occupancy_s"] = time.perf_counter() - t0c
+
+    t0b = time.perf_counter()
+    occ = occupancy_grids(alive, R, source)
+    macro_ijk = macroblocks(alive, R, S, B)
+    planes = bake_planes(source, alive, T, lo, hi, recipe) if T > 0 else None
+    if planes is not None:
+        metrics["plane_alive_texels"] = int((planes.reshape(3, T * T, 8) != 0).any(-1).sum())
+    atlas, index = bake_atlas(source, macro_ijk, S, B, lo, hi, recipe)
+    mlp = source.mlp_weights()
+    metrics["time_bake_s"] = time.perf_counter() - t0b
+
+    t0w = time.perf_counter()
+    block_meta = {"format": BLOCK_FORMAT, "block": block_id, "level": level, "center": center.tolist(),
+                  "scale": scale, "owned": [None if v is None else float(v) for v in owned],
+                  "viewer_from_training": M.tolist(),
+                  "far_field": bool(any(v is None for v in owned) or not recipe.clip_to_owned),
+                  "clip_to_owned": recipe.clip_to_owned}
+    metrics.update(write_block(out, recipe, S=S, T=T, B=B, R=R, atlas=atlas, index=index, planes=planes, occ=occ,
+                               mlp=mlp, n_macroblocks=len(macro_ijk), block_meta={**block_meta, **(meta or {})}))
+    metrics["time_write_s"] = time.perf_counter() - t0w
+
+    t0e = time.perf_counter()
+    if eval_cameras:
+        metrics.update(eval_block(source, out, eval_cameras, owned_w, settings, recipe))
+    metrics["time_eval_s"] = time.perf_counter() - t0e
+    metrics["wall_s"] = time.perf_counter() - t_start
+    # the artifact stays deterministic: times go to the returned metrics only
+    write_json(out / "bake_log.json", _jsonable({k: v for k, v in metrics.items()
+                                                 if not (k.startswith("time_") or k == "wall_s")}))
+    return _jsonable(metrics)
+
+
+def grid_sizes(source, recipe: Recipe) -> tuple[int, int, int, int]:
+    """(S, T, B, R): sparse grid and triplane resolutions (the recipe's, else the source's),
+    macroblock size and the finest resolution R (T, or S without triplanes); BadInput unless S is a
+    multiple of B and T of S."""
     B = recipe.data_block_size
     S = int(recipe.sparse_grid_resolution if recipe.sparse_grid_resolution is not None else source.sparse_grid_resolution)
     T = int(recipe.triplane_resolution if recipe.triplane_resolution is not None else source.triplane_resolution)
@@ -517,21 +572,16 @@ def bake_block(source, out: Path, recipe: Recipe, *, o_world: np.ndarray, d_worl
         raise BadInput(f"bake.sparse_grid_resolution: {S} is not a multiple of data_block_size {B}")
     if T < 0 or (T > 0 and T % S):
         raise BadInput(f"bake.triplane_resolution: {T} is not a multiple of sparse_grid_resolution {S}")
-    R = T if T > 0 else S
-    lo, hi = br.value_ranges(recipe.range_density, recipe.range_features)
+    return S, T, B, T if T > 0 else S
+
+
+def bake_occupancy(source, recipe: Recipe, o_world: np.ndarray, d_world: np.ndarray, owned: tuple, R: int,
+                   settings: br.RenderSettings) -> tuple[np.ndarray, dict]:
+    """The alive voxels (K, 3) (viewer-axes indices at resolution R) from the training rays, within
+    the owned prism with ``clip_to_owned``, and the occupancy metrics."""
     center = np.asarray(source.center, dtype=np.float64)
     scale = float(source.scale)
-    owned = tuple(owned)
-    owned_w = tuple((-math.inf if v is None else float(v)) if i % 2 == 0 else (math.inf if v is None else float(v))
-                    for i, v in enumerate(owned))
-    owned_local = tuple(None if v is None else (float(v) - center[i // 2]) * scale for i, v in enumerate(owned))
-    settings = br.RenderSettings(near=recipe.near, step_mult=recipe.step_mult, background=tuple(recipe.background))
     step = 4.0 / R / recipe.step_mult
-    metrics: dict[str, Any] = {"block": block_id, "level": level, "sparse_grid_resolution": S,
-                               "triplane_resolution": T, "data_block_size": B}
-
-    # -- occupancy from the training rays
-    t0c = time.perf_counter()
     o_w = np.asarray(o_world, dtype=np.float64).reshape(-1, 3)
     d_w = np.asarray(d_world, dtype=np.float64).reshape(-1, 3)
     clip = owned if recipe.clip_to_owned else (None, None, None, None)
@@ -540,44 +590,51 @@ def bake_block(source, out: Path, recipe: Recipe, *, o_world: np.ndarray, d_worl
     alive = alive_from_samples(c_alive, R)
     n_alive_seen = len(alive)
     if recipe.clip_to_owned and len(alive):
+        owned_local = tuple(None if v is None else (float(v) - center[i // 2]) * scale for i, v in enumerate(owned))
         alive = alive[voxel_touches_owned(alive, R, owned_local)]
-    metrics.update({"occupancy_rays": info["n_rays"], "occupancy_samples": info["n_samples"],
-                    "occupancy_alive_samples": info["n_alive_samples"], "occupancy_sampler": info["sampler"],
-                    "alive_voxels": int(len(alive)), "alive_voxels_outside_owned": int(n_alive_seen - len(alive)),
-                    "time_occupancy_s": time.perf_counter() - t0c})
+    return alive, {"occupancy_rays": info["n_rays"], "occupancy_samples": info["n_samples"],
+                   "occupancy_alive_samples": info["n_alive_samples"], "occupancy_sampler": info["sampler"],
+                   "alive_voxels": int(len(alive)), "alive_voxels_outside_owned": int(n_alive_seen - len(alive))}
 
-    # -- derived masks
-    t0b = time.perf_counter()
-    occ = occupancy_grids(alive, R, source)
+
+def macroblocks(alive: np.ndarray, R: int, S: int, B: int) -> np.ndarray:
+    """(n, 3) indices of the macroblocks (B^3 voxels of the sparse grid) holding an alive voxel, in
+    C order over (b0, b1, b2)."""
     nb = S // B
-    macro = _pool(alive // (R // S), B, S)[:nb, :nb, :nb]
-    macro_ijk = np.argwhere(macro)  # C order over (b0, b1, b2)
+    return np.argwhere(_pool(alive // (R // S), B, S)[:nb, :nb, :nb])
 
-    # -- triplanes
-    planes = None
-    if T > 0:
-        planes = np.zeros((3, T, T, 8), dtype=np.uint8)
-        ax_c = -2.0 + (np.arange(T) + 0.5) * (4.0 / T)
-        for k, (a, b) in enumerate(br.PLANE_AXES):
-            m2 = np.zeros((T, T), dtype=bool)
-            if len(alive):
-                m2[alive[:, a], alive[:, b]] = True
-            m2 = _max_filter_2d(m2, recipe.plane_dilation)
-            ia, ib = np.nonzero(m2)
-            if len(ia) == 0:
-                continue
-            pv = np.zeros((len(ia), 3))
-            pv[:, a] = ax_c[ia]
-            pv[:, b] = ax_c[ib]
-            pt = pv @ M.T
-            j = TRAIN_PLANE_OF_VIEWER_PLANE[k]
-            uv = pt[:, [x for x in range(3) if x != j]]
-            vals = _eval_batched(lambda q, j=j: source.plane_values(j, q), uv, recipe.batch)
-            planes[k, ia, ib] = quantize(vals, lo, hi)  # dead texels stay byte 0 (raw -1e6)
-        metrics["plane_alive_texels"] = int((planes.reshape(3, T * T, 8) != 0).any(-1).sum())
 
-    # -- sparse grid atlas
+def bake_planes(source, alive: np.ndarray, T: int, lo: np.ndarray, hi: np.ndarray, recipe: Recipe) -> np.ndarray:
+    """(3, T, T, 8) bytes of the triplanes (viewer plane k): texels within ``plane_dilation`` of an
+    alive voxel's projection hold the source's plane values; dead texels stay byte 0 (raw -1e6)."""
+    planes = np.zeros((3, T, T, 8), dtype=np.uint8)
+    ax_c = -2.0 + (np.arange(T) + 0.5) * (4.0 / T)
+    for k, (a, b) in enumerate(br.PLANE_AXES):
+        m2 = np.zeros((T, T), dtype=bool)
+        if len(alive):
+            m2[alive[:, a], alive[:, b]] = True
+        m2 = _max_filter_2d(m2, recipe.plane_dilation)
+        ia, ib = np.nonzero(m2)
+        if len(ia) == 0:
+            continue
+        pv = np.zeros((len(ia), 3))
+        pv[:, a] = ax_c[ia]
+        pv[:, b] = ax_c[ib]
+        pt = pv @ M.T
+        j = TRAIN_PLANE_OF_VIEWER_PLANE[k]
+        uv = pt[:, [x for x in range(3) if x != j]]
+        vals = _eval_batched(lambda q, j=j: source.plane_values(j, q), uv, recipe.batch)
+        planes[k, ia, ib] = quantize(vals, lo, hi)
+    return planes
+
+
+def bake_atlas(source, macro_ijk: np.ndarray, S: int, B: int, lo: np.ndarray, hi: np.ndarray,
+               recipe: Recipe) -> tuple[np.ndarray, np.ndarray]:
+    """(atlas (W, H, D, 8) bytes, block index (nb, nb, nb, 3) int16, -1 = empty): each macroblock's
+    (B+1)^3 voxels of the source's grid values (the apron repeats the neighbour's first layer) in
+    the next atlas slot (:func:`atlas_layout`); padding blocks are raw 0 (byte 128)."""
     A = B + 1
+    nb = S // B
     n_occ = len(macro_ijk)
     ax_, ay_, az_ = atlas_layout(n_occ, A)
     atlas = np.full((ax_ * A, ay_ * A, az_ * A, 8), 128, dtype=np.uint8)
@@ -596,44 +653,33 @@ def bake_block(source, out: Path, recipe: Recipe, *, o_world: np.ndarray, d_worl
             q = quantize(vals, lo, hi).reshape(len(blk), A, A, A, 8)
             for n, sl in enumerate(slots[s:s + per]):
                 atlas[sl[0] * A:(sl[0] + 1) * A, sl[1] * A:(sl[1] + 1) * A, sl[2] * A:(sl[2] + 1) * A] = q[n]
-    mlp = source.mlp_weights()
-    metrics["time_bake_s"] = time.perf_counter() - t0b
+    return atlas, index
 
-    # -- files
-    t0w = time.perf_counter()
+
+def write_block(out: Path, recipe: Recipe, *, S: int, T: int, B: int, R: int, atlas: np.ndarray, index: np.ndarray,
+                planes: np.ndarray | None, occ: dict, mlp: dict, n_macroblocks: int, block_meta: dict) -> dict:
+    """The block's files (:func:`write_assets`) and ``block.json``: the file list, sizes, VRAM
+    estimate and render settings, then ``block_meta`` (the block's identity and frame); returns the
+    size metrics."""
     files = write_assets(out, S=S, T=T, B=B, atlas=atlas, index=index, planes=planes, occ=occ, mlp=mlp,
                          range_density=recipe.range_density, range_features=recipe.range_features)
     disk = {name: (out / name).stat().st_size for name in files}
     vram = estimate_vram(S=S, T=T, B=B, atlas_shape=atlas.shape[:3], mlp=mlp, R=R)
-    block_meta = {
-        "format": BLOCK_FORMAT, "block": block_id, "level": level, "center": center.tolist(), "scale": scale,
-        "owned": [None if v is None else float(v) for v in owned], "viewer_from_training": M.tolist(),
-        "far_field": bool(any(v is None for v in owned) or not recipe.clip_to_owned),
-        "clip_to_owned": recipe.clip_to_owned, "files": sorted(files), "bytes": int(sum(disk.values())),
-        "vram_bytes": int(vram["total"]), "n_macroblocks": int(n_occ),
-        "render": {"step_mult": recipe.step_mult, "background": list(recipe.background)},
-    }
-    block_meta.update(meta or {})
-    write_json(out / "block.json", block_meta)
+    A = B + 1
+    nb = S // B
+    write_json(out / "block.json", {
+        "files": sorted(files), "bytes": int(sum(disk.values())), "vram_bytes": int(vram["total"]),
+        "n_macroblocks": int(n_macroblocks),
+        "render": {"step_mult": recipe.step_mult, "background": list(recipe.background)}, **block_meta})
     kinds = {"sparse_grid": sum(v for k, v in disk.items() if k.startswith("sparse_grid")),
              "planes": sum(v for k, v in disk.items() if k.startswith("plane_")),
              "occupancy": sum(v for k, v in disk.items() if k.startswith("occupancy_grid")),
              "json": disk.get("scene_params.json", 0)}
-    metrics.update({"n_macroblocks": int(n_occ), "n_macroblocks_total": int(nb ** 3),
-                    "macroblock_fraction": n_occ / nb ** 3, "atlas_blocks": [ax_, ay_, az_],
-                    "bytes": int(sum(disk.values())), "bytes_by_kind": kinds, "vram_bytes": int(vram["total"]),
-                    "vram_by_kind": vram, "n_files": len(files), "time_write_s": time.perf_counter() - t0w})
-
-    # -- baked vs trained on held-out views
-    t0e = time.perf_counter()
-    if eval_cameras:
-        metrics.update(eval_block(source, out, eval_cameras, owned_w, settings, recipe))
-    metrics["time_eval_s"] = time.perf_counter() - t0e
-    metrics["wall_s"] = time.perf_counter() - t_start
-    # the artifact stays deterministic: times go to the returned metrics only
-    write_json(out / "bake_log.json", _jsonable({k: v for k, v in metrics.items()
-                                                 if not (k.startswith("time_") or k == "wall_s")}))
-    return _jsonable(metrics)
+    return {"n_macroblocks": int(n_macroblocks), "n_macroblocks_total": int(nb ** 3),
+            "macroblock_fraction": n_macroblocks / nb ** 3,
+            "atlas_blocks": [atlas.shape[0] // A, atlas.shape[1] // A, atlas.shape[2] // A],
+            "bytes": int(sum(disk.values())), "bytes_by_kind": kinds, "vram_bytes": int(vram["total"]),
+            "vram_by_kind": vram, "n_files": len(files)}
 
 
 def _jsonable(obj):
@@ -651,7 +697,7 @@ def _jsonable(obj):
 
 def write_assets(out: Path, *, S: int, T: int, B: int, atlas: np.ndarray, index: np.ndarray, planes, occ: dict,
                  mlp: dict, range_density, range_features) -> list[str]:
-    """Write the MERF file set (layout in ``shared/MERF_FORMAT.md``); returns the file names."""
+    """Write the MERF file set (layout in docs/format.md §3); returns the file names."""
     files = []
 
     def put(name, px):
@@ -784,7 +830,7 @@ def _pooled_psnr(sse: float, n: int) -> float | None:
     """PSNR of the pixels of all views together (a view with few pixels weighs little; the mean
     of per-view PSNRs would let one small view swing the metric by several dB). The MSE floor is
     ``psnr_np``'s: identical renders score 100 dB."""
-    return mse_to_psnr(max(sse / n, 1e-10)) if n else None
+    return mse_to_psnr(sse / n) if n else None
 
 
 def eval_block(source, folder: Path, cameras: list, owned_w, settings: br.RenderSettings, recipe: Recipe) -> dict:
@@ -864,7 +910,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     check_inputs(inputs, "bake", ["submodel", "scene", "partition"])
     from workers.ingest import Scene
     from workers.partition import Partition
-    from workers.train_block import load_submodel
+    from workers.submodel import load_submodel
 
     scene = Scene.load(inputs["scene"])
     part = Partition.load(inputs["partition"])

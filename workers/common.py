@@ -2,7 +2,7 @@
 
 A stage is a pure function ``run(recipe, inputs, out, ckpt) -> metrics``: ``inputs`` maps names to
 read-only artifact folders, ``out`` is an empty folder the stage fills, ``ckpt`` saves and restores
-progress of long stages. The store (orchestrator/store.py) implements the folders and the
+progress of long stages. The store (orchestrator/store/) implements the folders and the
 checkpointer; standalone runs use plain folders (``FolderCheckpointer``).
 """
 
@@ -346,6 +346,26 @@ def describe(cls: type, indent: str = "") -> str:
         if dataclasses.is_dataclass(hints[f.name]):
             lines.append(describe(hints[f.name], indent + "  "))
     return "\n".join(lines)
+
+
+def save_tensors(path: Path | str, tensors: dict, metadata: dict[str, str] | None = None) -> None:
+    """``safetensors.torch.save_file`` with the metadata keys in sorted order.
+
+    safetensors writes the ``__metadata__`` map in hash order, which changes from process to process:
+    the same tensors would give other bytes, so another digest in the store and no early cutoff.
+    Reordering keys keeps the header's length, so the padding and the data offsets stay valid."""
+    from safetensors.torch import save
+
+    data = bytearray(save(tensors, metadata=metadata))
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(bytes(data[8:8 + n]))
+    if "__metadata__" in header:
+        header["__metadata__"] = dict(sorted(header["__metadata__"].items()))
+    text = json.dumps(header, separators=(",", ":"), ensure_ascii=False).encode()
+    if len(text) > n:  # never: the same keys and values, reordered
+        raise RuntimeError(f"{path}: safetensors header grew when sorted")
+    data[8:8 + n] = text + b" " * (n - len(text))
+    Path(path).write_bytes(bytes(data))
 
 
 def write_json(path: Path, obj: Any) -> None:

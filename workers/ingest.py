@@ -687,7 +687,8 @@ def _read_nerfstudio(source: Path, recipe: Recipe) -> _Raw:
                 str(tpath))
 
 
-def _read_source(source: Path, recipe: Recipe) -> _Raw:
+def read_source(source: Path, recipe: Recipe) -> _Raw:
+    """The source model (COLMAP or transforms.json) in ``source``, read but not yet checked."""
     if not source.is_dir():
         raise BadInput(f"{source}: source folder not found")
     for key in ("images", "model"):
@@ -765,7 +766,9 @@ def _validate_image(path: Path) -> str:
     return h.hexdigest()
 
 
-def _validate(raw: _Raw, recipe: Recipe, source: Path) -> tuple[list[str], list[Path | None]]:
+def validate(raw: _Raw, recipe: Recipe, source: Path) -> tuple[list[str], list[Path | None]]:
+    """Check the model, every pose, image and depth map of ``raw`` (``BadInput`` naming the file);
+    returns each image's content hash and its depth file (None: none)."""
     n = len(raw.names)
     if n < recipe.min_images:
         extra = f" ({raw.unregistered} unregistered)" if raw.unregistered else ""
@@ -984,7 +987,9 @@ def _level_frame(P: np.ndarray, n: np.ndarray, cam_scale: float, q: float, where
     return R0, Pr, gm, r, radius, ground
 
 
-def _normalize(raw: _Raw, recipe: Recipe) -> _Norm:
+def normalize(raw: _Raw, recipe: Recipe) -> _Norm:
+    """The similarity (rotation, origin, scale) that brings ``raw`` into the scene frame: z up,
+    the ground at z = 0, scaled as ``recipe.scale`` says."""
     m = raw.C.mean(0)
     C = raw.C - m
     P = raw.points - m
@@ -1025,7 +1030,8 @@ def _normalize(raw: _Raw, recipe: Recipe) -> _Norm:
     return _Norm(s, R, c0, how, mode, diameter)
 
 
-def _split(names: list[str], recipe: Recipe, source: Path, model_file: str) -> tuple[list[str], str, list[str]]:
+def split_views(names: list[str], recipe: Recipe, source: Path,
+                model_file: str) -> tuple[list[str], str, list[str]]:
     """Each image's split, how it was chosen, and the eval views off the capture path (the
     procedural town's ``eval_offpath``: scored apart from the interleaved ones)."""
     eval_names = list(recipe.eval_names)
@@ -1069,10 +1075,10 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     """Read, validate and normalize ``inputs["source"]``; write the scene artifact into ``out``."""
     check_inputs(inputs, "ingest", ["source"])
     source = Path(inputs["source"])
-    raw = _read_source(source, recipe)
-    shas, depths = _validate(raw, recipe, source)
-    split, split_how, offpath = _split(raw.names, recipe, source, raw.model_file)
-    norm = _normalize(raw, recipe)
+    raw = read_source(source, recipe)
+    shas, depths = validate(raw, recipe, source)
+    split, split_how, offpath = split_views(raw.names, recipe, source, raw.model_file)
+    norm = normalize(raw, recipe)
     Rw = np.einsum("ij,njk->nik", norm.R, raw.R)
     Cw = norm.points(raw.C)
     Pw = norm.points(raw.points)

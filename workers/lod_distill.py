@@ -1,15 +1,14 @@
 """Stage ``lod_distill``: one coarse block (level l+1) distilled from its frozen children (level l).
 
-DESIGN §2 step 3: a block of level l+1 covers 2x2 blocks of level l at the SAME grid resolution, so
+docs/design.md §7.2: a block of level l+1 covers 2x2 blocks of level l at the SAME grid resolution, so
 half the resolution per metre. The partition already decides which levels exist (a level that no
-viewing distance needs is not built; a one-level partition has no coarse block):
-:func:`coarse_blocks` lists the coarse blocks, level by level, and :func:`lod_nodes` the graph nodes
-with their inputs.
+viewing distance needs is not built; a one-level partition has no coarse block);
+``orchestrator.plan.lod_nodes`` makes one node per coarse block, level by level, with its inputs.
 
 Inputs: ``scene``, ``partition`` and ``child:<id>`` for every child of ``recipe.block`` (submodel
 folders: train_block's for children of level 0, lod_distill's for coarser children). Output: a
 submodel folder exactly like train_block's (``model.safetensors``, ``model.json``, ``log.jsonl``),
-in the coarse block's local frame (``workers.train_block.load_submodel`` loads it, bake bakes it).
+in the coarse block's local frame (``workers.submodel.load_submodel`` loads it, bake bakes it).
 
 The student has the children's architecture (``FieldConfig``, sampling step, occupancy resolution)
 in the coarse block's frame. The teachers are frozen (``requires_grad_(False)``, eval mode, every
@@ -46,7 +45,7 @@ views, pixels of its mask whose ray lies in its cell: the student's and the chil
 PSNR/SSIM against the photos and the student-vs-children fidelity PSNR, at full resolution and
 **from the distance at which the viewer would use this level** (each view downscaled by
 ``s = min(1, dist / (voxel * f))``, ``voxel`` the student's finest texel, ``f`` the view's focal
-length; ``workers.refine.viewer_scale``); ``lod_gap_db`` = children PSNR - student PSNR there.
+length; ``workers.rays.viewer_scale``); ``lod_gap_db`` = children PSNR - student PSNR there.
 
 Checkpoints (``ckpt.save`` every ``ckpt_every`` steps: student parameters, Adam state, occupancy,
 RNG, step, wall time, log) resume a retried task; a checkpoint of another recipe or other children
@@ -71,7 +70,10 @@ import torch
 
 from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
                             describe, doc, empty_output, load_recipe, need, read_json, to_dict)
-from workers import refine as rf
+from workers.rays import BlockMasks, NearBounds, evaluate_cut, load_rays, make_view, viewer_scale
+from workers.submodel import (Log, configure, freeze, inputs_digest, level_schedule, load_block_model,
+                              load_checkpoint, lr_schedule, mlp_meta, parse_models, partition_keys, placed,
+                              save_checkpoint, submodel_folder, write_submodel)
 
 STAGE = "lod_distill"
 VERSION = 1
@@ -132,33 +134,6 @@ class Recipe:
         need(self, 0 <= self.prior_until <= 1, "prior_until", "a fraction in [0, 1]")
         need(self, self.eval_every >= 0 and self.eval_max_views >= 0, "eval_every", ">= 0")
         need(self, self.ckpt_every >= 0, "ckpt_every", ">= 0")
-
-
-# ------------------------------------------------------------------------------- planner helpers
-
-
-def coarse_blocks(partition: Any) -> list[dict]:
-    """Coarse blocks (level >= 1) of a partition (a Partition, partition.json dict or folder), level by
-    level, each ``{"id", "level", "children"}``: the order in which they can be distilled. Empty for a
-    one-level partition (the partition decides which levels a scene needs)."""
-    blocks = rf._partition_blocks(partition)
-    out = [{"id": b["id"], "level": int(b["level"]), "children": list(b.get("children", []))}
-           for b in blocks if int(b["level"]) >= 1]
-    return sorted(out, key=lambda b: (b["level"], b["id"]))
-
-
-def lod_nodes(partition: Any) -> list[dict]:
-    """Graph nodes of this stage: ``{"name": "lod_distill[<id>]", "block", "level", "inputs"}`` with
-    ``inputs``: input name -> producing node (``scene`` <- ingest, ``partition`` <- partition,
-    ``child:<cid>`` <- train_block[<cid>] or lod_distill[<cid>])."""
-    levels = {b["id"]: int(b["level"]) for b in rf._partition_blocks(partition)}
-    nodes = []
-    for b in coarse_blocks(partition):
-        inputs = {"scene": "ingest", "partition": "partition"}
-        for c in b["children"]:
-            inputs[f"child:{c}"] = rf.producer({"id": c, "level": levels.get(c, b["level"] - 1)})
-        nodes.append({"name": f"{STAGE}[{b['id']}]", "block": b["id"], "level": b["level"], "inputs": inputs})
-    return nodes
 
 
 # ------------------------------------------------------------------------------------ the trainer
@@ -243,7 +218,7 @@ def probe_density(model, cells: torch.Tensor, gen: torch.Generator, per_cell: in
                 p = (ijk + jit) * (4.0 / r) - 2.0
                 sig = model.field.density(p)
                 flat.scatter_reduce_(0, cc, sig.float(), reduce="amax", include_self=True)
-    occ._refresh()
+    occ.refresh()
 
 
 def fidelity(preds: list, targets: list, views: list) -> dict:
@@ -269,8 +244,9 @@ class Distiller:
         try:
             self.block = b = part.block(recipe.block)
         except KeyError:
+            coarse = sorted((c for c in part.blocks if c.level >= 1), key=lambda c: (c.level, c.id))
             raise BadInput(f"{Path(inputs['partition']) / 'partition.json'}: block {recipe.block!r} not found "
-                           f"(coarse blocks: {', '.join(c['id'] for c in coarse_blocks(part)) or 'none'})") from None
+                           f"(coarse blocks: {', '.join(c.id for c in coarse) or 'none'})") from None
         if b.level < 1 or not b.children:
             raise BadInput(f"block: {b.id!r} is a level-{b.level} block without children; lod_distill "
                            "distills coarse blocks (level >= 1) from their children")
@@ -281,13 +257,13 @@ class Distiller:
         self.children = [part.block(c) for c in b.children]
         self.teacher_models, self.teacher_meta, self.child_folders = {}, {}, {}
         for cb in self.children:
-            folder = rf.submodel_folder(inputs[f"child:{cb.id}"], cb.id)
-            m = rf.load_model(folder, cb, f"child:{cb.id}", device)
-            rf.freeze(m)
+            folder = submodel_folder(inputs[f"child:{cb.id}"], cb.id)
+            m = load_block_model(folder, cb, f"child:{cb.id}", device)
+            freeze(m)
             self.teacher_models[cb.id] = m
             self.teacher_meta[cb.id] = read_json(folder / "model.json", "model.json")
             self.child_folders[f"child:{cb.id}"] = folder
-        self.teachers = [rf.placed(cb, self.teacher_models[cb.id]) for cb in self.children]
+        self.teachers = [placed(cb, self.teacher_models[cb.id]) for cb in self.children]
         cfgs = {json.dumps(m.cfg.to_json(), sort_keys=True) for m in self.teacher_models.values()}
         first = self.teacher_models[self.children[0].id]
         if len(cfgs) > 1:
@@ -304,20 +280,20 @@ class Distiller:
         big = max(self.children, key=lambda c: (c.n_rays, c.id))
         if self.student.deferred is not None:
             self.student.deferred.load_state_dict(self.teacher_models[big.id].deferred.state_dict())
-        self.sp = rf.placed(b, self.student, keep=[c.owned for c in self.children])
+        self.sp = placed(b, self.student, keep=[c.owned for c in self.children])
         occ = self.student.occupancy
         t0 = time.perf_counter()
         self.prior = occupancy_prior(occ, b.center, b.scale, self.teachers)
-        occ.seed, occ.limit, occ.use_seed = self.prior.clone(), self.prior, True
-        occ._refresh()
+        occ.set_prior(self.prior.clone(), self.prior)
         self.prior_s = time.perf_counter() - t0
         self.params = [p for p in self.student.parameters() if p.requires_grad]
         self.named = {n: p for n, p in self.student.named_parameters() if p.requires_grad}
         self.opt = torch.optim.Adam(self.params, lr=recipe.lr, betas=(0.9, 0.99), eps=1e-15)
         # data: the coarse block's training rays, near bounds as train_block
-        self.near = rf.near_bounds(self.scene, part)
-        masks = {k: rf.block_mask(part, b.id, k) for k in b.cameras}
-        self.rays = rf.load_rays(self.scene, part, list(b.cameras), masks, self.near)
+        self.near = NearBounds(self.scene)
+        block_masks = BlockMasks(inputs["partition"], b.id)
+        masks = {k: block_masks.get(k, self.scene.cameras[k]) for k in b.cameras}
+        self.rays = load_rays(self.scene, list(b.cameras), masks, self.near)
         if len(self.rays) == 0:
             raise BadInput(f"{Path(inputs['partition']) / 'masks' / (b.id + '.npz')}: block {b.id!r} has no "
                            "training pixels")
@@ -329,13 +305,13 @@ class Distiller:
             ev = ev[: recipe.eval_max_views]
         self.views, self.lod_views, self.lod_scales = [], [], []
         for k in ev:
-            full = rf.make_view(self.scene, k, 1.0, self.near, rf.block_mask(part, b.id, k))
+            full = make_view(self.scene, k, 1.0, self.near, block_masks.get(k, self.scene.cameras[k]))
             full.mask &= inside_mask(full.o, full.d, torch.full((full.o.shape[0],), full.near, dtype=torch.float64),
                                      b.owned, *self.slab).view(full.mask.shape)
             self.views.append(full)
             if recipe.eval_lod:
-                s, self.handover = rf.viewer_scale(self.scene.cameras[k], [b], {b.id: self.student})
-                v = rf.make_view(self.scene, k, s, self.near)
+                s, self.handover = viewer_scale(self.scene.cameras[k], [b], {b.id: self.student})
+                v = make_view(self.scene, k, s, self.near)
                 v.mask = inside_mask(v.o, v.d, torch.full((v.o.shape[0],), v.near, dtype=torch.float64), b.owned,
                                      *self.slab).view(v.image.shape[:2])
                 self.lod_views.append(v)
@@ -348,17 +324,11 @@ class Distiller:
     # -- schedules (train_block's)
     def lr_at(self, step: int) -> float:
         r = self.recipe
-        frac = min(1.0, step / max(1, r.steps))
-        lr = r.lr * (r.lr_final / r.lr) ** frac
-        if r.lr_warmup > 0 and step < r.lr_warmup:
-            lr *= 0.1 + 0.9 * step / r.lr_warmup
-        return lr
+        return lr_schedule(step, r.steps, r.lr, r.lr_final, r.lr_warmup)
 
     def level_fraction(self, step: int) -> float:
         r = self.recipe
-        if r.coarse_to_fine <= 0:
-            return 1.0
-        return min(1.0, 0.25 + 0.75 * step / (r.coarse_to_fine * r.steps))
+        return level_schedule(step, r.steps, r.coarse_to_fine)
 
     # -- teacher targets
     @torch.no_grad()
@@ -394,8 +364,7 @@ class Distiller:
         g = self.gen
         if occ.use_seed and step > r.prior_until * r.steps:
             probe_density(m, torch.nonzero(self.prior.view(-1)).view(-1).to(occ.device), g)
-            occ.use_seed = False
-            occ._refresh()
+            occ.stop_seed()
         for grp in self.opt.param_groups:
             grp["lr"] = self.lr_at(step)
         g = self.gen
@@ -471,11 +440,11 @@ class Distiller:
                 continue
             if tag not in self.teacher_eval:
                 preds: list = []
-                te = rf.evaluate_cut(self.teachers, views, "mixture", r.early_stop, device=self.device, preds=preds)
+                te = evaluate_cut(self.teachers, views, "mixture", r.early_stop, device=self.device, preds=preds)
                 self.teacher_eval[tag] = (te, preds)
             te, tpreds = self.teacher_eval[tag]
             spreds: list = []
-            se = rf.evaluate_cut([self.sp], views, mlp, r.early_stop, device=self.device, preds=spreds)
+            se = evaluate_cut([self.sp], views, mlp, r.early_stop, device=self.device, preds=spreds)
             fid = fidelity(spreds, tpreds, views)
             pre = "" if tag == "full" else "lod_"
             res.update({f"{pre}psnr": se["psnr"], f"{pre}ssim": se["ssim"], f"{pre}psnr_pooled": se["psnr_pooled"],
@@ -488,24 +457,22 @@ class Distiller:
     # -- checkpoints
     def save(self, ckpt: Checkpointer, digest: str, lines: list[dict]) -> None:
         occ = self.student.occupancy
-        rf.StateIO.save(ckpt, self.step, self.named, [self.opt],
+        save_checkpoint(ckpt, self.step, self.named, [self.opt],
                         {"occupancy.density": occ.density, "occupancy.seed": occ.seed.to(torch.uint8),
                          "rng": self.gen.get_state()},
                         {"format": CKPT_FORMAT, "recipe_sha256": digest, "step": self.step, "wall_s": self.wall,
                          "use_seed": occ.use_seed, "block": self.block.id}, lines, "lod_distill_ckpt_")
 
     def load(self, folder: Path, digest: str) -> list[dict]:
-        meta, extra, lines = rf.StateIO.load(folder, self.named, [self.opt], CKPT_FORMAT, digest)
+        meta, extra, lines = load_checkpoint(folder, self.named, [self.opt], CKPT_FORMAT, digest)
         occ = self.student.occupancy
         try:
-            occ.density = extra["occupancy.density"].to(occ.device).float()
-            occ.seed = extra["occupancy.seed"].to(occ.device).bool()
+            occ.load_state_dict({"density": extra["occupancy.density"], "seed": extra["occupancy.seed"],
+                                 "use_seed": torch.tensor([bool(meta["use_seed"])], dtype=torch.uint8)})
             self.gen.set_state(extra["rng"])
-            occ.use_seed = bool(meta["use_seed"])
             self.step, self.wall = int(meta["step"]), float(meta["wall_s"])
         except KeyError as e:
             raise BadInput(f"{Path(folder) / 'state.safetensors'}: damaged checkpoint (missing {e})") from None
-        occ._refresh()
         return lines
 
 
@@ -522,10 +489,10 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     log = log or (lambda s: print(s, file=sys.stderr, flush=True))
-    threads, device = rf.configure()
+    threads, device = configure()
     t_start = time.perf_counter()
     D = Distiller(recipe, inputs, device, log)
-    digest = rf.inputs_digest(recipe, D.child_folders)
+    digest = inputs_digest(recipe, D.child_folders)
     lines: list[dict] = []
     if ckpt is not None and ckpt.latest() is not None:
         lines = D.load(Path(ckpt.latest()), digest)
@@ -543,7 +510,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
         t_last = now
         return D.wall
 
-    L = rf.Log(out / "log.jsonl", lines)
+    L = Log(lines).open(out / "log.jsonl")
 
     def logw(obj: dict) -> None:
         L.write({"step": D.step, "wall_s": round(tick(), 3), **obj})
@@ -601,11 +568,12 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
                                            "lod_children_psnr", "lod_fidelity_psnr", "lod_gap_db")},
                "lod_scales": D.lod_scales, "handover_distance_at_view_focal": getattr(D, "handover", None)}
     base = D.teacher_meta[D.children[0].id]
-    rf.write_submodel_folder(out, D.student, b, stage=STAGE, stage_version=VERSION, metrics=metrics,
-                             recipe=to_dict(recipe), base=base,
-                             extra={"distilled_from": list(b.children), "children": list(b.children),
-                                    "parent": b.parent, "background": "white (distillation targets)"},
-                             log_lines=L.lines)
+    write_submodel(out, D.student, b, stage=STAGE, stage_version=VERSION, metrics=metrics,
+                   recipe=to_dict(recipe), base=base,
+                   extra={**partition_keys(b), "deferred_mlp": mlp_meta(D.student, shared=False),
+                          "distilled_from": list(b.children), "children": list(b.children),
+                          "parent": b.parent, "background": "white (distillation targets)"},
+                   log_lines=L.lines)
     return metrics
 
 
@@ -627,7 +595,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def body() -> dict:
         recipe = load_recipe(Recipe, args.recipe, args.set, section="lod", extra={"block": args.block})
-        kids = rf.parse_models(args.child, "--child", args.children)
+        kids = parse_models(args.child, "--child", args.children)
         inputs = {"scene": args.scene, "partition": args.partition, **{f"child:{k}": v for k, v in kids.items()}}
         ck = FolderCheckpointer(args.ckpt) if args.ckpt else None
         return run(recipe, inputs, empty_output(args.out), ck)

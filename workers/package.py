@@ -51,7 +51,8 @@ from workers.common import (BadInput, Checkpointer, QualityError, add_recipe_arg
                             empty_output, load_recipe, read_json, write_json)
 
 STAGE = "package"
-VERSION = 2  # 2: quality at full resolution against the un-baked fields, off-path apart, holes counted
+VERSION = 3  # 2: quality at full resolution against the un-baked fields, off-path apart, holes counted;
+# 3: the manifest's frame states the contraction's formula
 MANIFEST_FORMAT = "cityweb.manifest/1"
 SCHEMA_PATH = Path(__file__).resolve().parent / "schemas" / "manifest.schema.json"
 
@@ -203,6 +204,9 @@ def _camera_entry(cam) -> dict:
 
 
 def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer | None = None) -> dict:
+    """Package the baked blocks (see the module doc). The phases: :func:`copy_blocks`,
+    :func:`scene_levels` (handover distances), :func:`deferred_mlp`, :func:`scene_manifest`,
+    :func:`quality_report`, then the guard :func:`check_scene`."""
     t_start = time.perf_counter()
     check_inputs(inputs, "package", ["partition", "scene"], ["mlp"], prefixes=["block:", "submodel:"])
     from workers.ingest import Scene
@@ -212,7 +216,27 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     part = Partition.load(inputs["partition"])
     out = Path(out)
     (out / "blocks").mkdir(parents=True, exist_ok=True)
+    entries, left_out, mlps = copy_blocks(inputs, part, out)
+    levels = scene_levels(part, entries, recipe)
+    dm = deferred_mlp(inputs, mlps)
+    manifest = scene_manifest(scene, levels, entries, dm, left_out, recipe)
+    report, times = quality_report(out, manifest, scene, part, inputs, recipe)
+    write_manifest(out, manifest)
+    write_json(out / "report.json", report)
+    q = manifest.get("quality", {})
+    check_scene(q, report["views"], recipe.min_psnr)
+    return {"blocks": len(entries), "levels": len(levels), "bytes": manifest["totals"]["bytes"],
+            "vram_bytes": manifest["totals"]["vram_bytes"], "deferred_mlp": dm["mode"],
+            **{k: q.get(k) for k in ("baked_psnr", "trained_psnr", "baked_psnr_offpath",
+                                     "trained_psnr_offpath", "baked_vs_trained_psnr", "baked_psnr_quarter",
+                                     "background_px_in_footprint", "background_px_in_footprint_trained")},
+            "left_out": len(left_out),
+            "render_s_per_view": float(np.mean(times)) if times else None, "wall_s": time.perf_counter() - t_start}
 
+
+def copy_blocks(inputs: dict[str, Path], part, out: Path) -> tuple[list[dict], list[dict], dict[str, dict]]:
+    """Copy every ``block:<id>`` input's files to ``out/blocks/<id>/``: (the manifest's block
+    entries in partition order, what is left out and why, each block's deferred MLP weights)."""
     baked = {k.split(":", 1)[1]: Path(v) for k, v in inputs.items() if k.startswith("block:")}
     if not baked:
         raise BadInput("package: no baked blocks (inputs block:<id>)")
@@ -248,8 +272,12 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
             "sparse_grid_resolution": int(params["sparse_grid_resolution"]),
             "triplane_resolution": int(params["triplane_resolution"]), "n_macroblocks": int(meta.get("n_macroblocks", 0)),
         })
+    return entries, left_out, mlps
 
-    # levels and handover distances
+
+def scene_levels(part, entries: list[dict], recipe: Recipe) -> list[dict]:
+    """The manifest's levels that hold a packaged block: grid, world voxel size and the handover
+    distance to the next coarser level (see the module doc; None for the coarsest)."""
     f_ref = 0.5 * recipe.reference_height_px / math.tan(math.radians(recipe.reference_fov_y_deg) / 2)
     levels = []
     for lv in part.levels:
@@ -263,27 +291,35 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
                        "voxel_size": 4.0 / (res * e["scale"]), "handover_distance": None})
     for a, b in zip(levels[:-1], levels[1:]):
         a["handover_distance"] = b["voxel_size"] * f_ref / recipe.handover_pixels
+    return levels
 
-    # deferred MLP
+
+def deferred_mlp(inputs: dict[str, Path], mlps: dict[str, dict]) -> dict:
+    """The manifest's ``deferred_mlp``: the ``mlp`` input's shared weights; without one, the blocks'
+    own weights, shared when they are all the same, else ``per_block``."""
     if "mlp" in inputs:
         w = read_json(Path(inputs["mlp"]) / "deferred_mlp.json", "deferred_mlp.json")
-        dm = {"mode": "shared", "weights": {k: w[k] for k in ("0_weights", "1_weights", "2_weights", "0_bias", "1_bias", "2_bias")}}
-    else:
-        first = next(iter(mlps.values()))
-        same = all(m == first for m in mlps.values())
-        dm = {"mode": "shared", "weights": first} if same else {"mode": "per_block", "weights": None}
+        return {"mode": "shared",
+                "weights": {k: w[k] for k in ("0_weights", "1_weights", "2_weights", "0_bias", "1_bias", "2_bias")}}
+    first = next(iter(mlps.values()))
+    same = all(m == first for m in mlps.values())
+    return {"mode": "shared", "weights": first} if same else {"mode": "per_block", "weights": None}
 
-    cams = scene.cameras
+
+def scene_manifest(scene, levels: list[dict], entries: list[dict], dm: dict, left_out: list[dict],
+                   recipe: Recipe) -> dict:
+    """manifest.json without its ``quality`` (see the module doc)."""
     evals = scene.eval
-    default_cam = _camera_entry(evals[0] if evals else cams[0])
-    manifest = {
+    default_cam = _camera_entry(evals[0] if evals else scene.cameras[0])
+    return {
         "format": MANIFEST_FORMAT,
         "frame": {
             "world": "normalized scene frame: z up, origin at the ground footprint centre (workers.ingest); "
                      "all manifest coordinates and the viewer's camera use it directly",
             "local": "block local (training) frame: local = (world - center) * scale, float64 subtraction first",
             "viewer_from_training": br.VIEWER_FROM_TRAINING.tolist(),
-            "contraction": "MERF: local space -> [-2, 2]^3 (DESIGN section 3)",
+            "contraction": "MERF: local space -> [-2, 2]^3; with m = max_j |x_j|: x if m <= 1, else x_j / m "
+                           "where |x_j| < m and sign(x_j) (2 - 1/|x_j|) where |x_j| = m",
             "assets": "texture axis k = MERF viewer axis k: asset = M @ contract(local); the deferred MLP "
                       "takes the unit world direction (= M @ asset-frame direction)",
         },
@@ -301,37 +337,32 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
         "left_out": left_out,
     }
 
-    # quality report: the viewer's LOD cut of the baked scene on held-out views (and, with
-    # submodel:<id> inputs, the trained composite: the same rules on the un-baked fields)
+
+def quality_report(out: Path, manifest: dict, scene, part, inputs: dict[str, Path],
+                   recipe: Recipe) -> tuple[dict, list[float]]:
+    """The viewer's LOD cut of the baked scene on held-out views (and, with ``submodel:<id>`` inputs,
+    the trained composite: the same rules on the un-baked fields): (report.json, seconds per view);
+    sets ``manifest["quality"]``. Nothing without held-out views or with ``eval_max_views`` 0."""
     report: dict[str, Any] = {"views": []}
     times: list[float] = []
-    if recipe.eval_max_views > 0 and evals:
-        validate_manifest(manifest, str(out / "manifest.json"))
-        _, blocks = load_scene_blocks(out, manifest)
-        fields = _trained_fields(inputs, manifest)
-        offpath = {c.name for c in scene.eval_offpath}
-        chosen = (scene.eval_interleaved[: recipe.eval_max_views]
-                  + scene.eval_offpath[: recipe.eval_max_views])
-        for cam in chosen:
-            t0 = time.perf_counter()
-            seen = footprint_pixels(cam, part)
-            view = {"camera": cam.name, "offpath": cam.name in offpath,
-                    **_score_view(out, manifest, blocks, fields, cam, recipe.eval_scale, seen)}
-            view["quarter"] = _score_view(out, manifest, blocks, fields, cam, recipe.eval_scale / 4, seen)
-            times.append(time.perf_counter() - t0)
-            report["views"].append(view)
-        manifest["quality"] = _quality(report["views"], recipe.eval_scale)
-    write_manifest(out, manifest)
-    write_json(out / "report.json", report)
-    q = manifest.get("quality", {})
-    check_scene(q, report["views"], recipe.min_psnr)
-    return {"blocks": len(entries), "levels": len(levels), "bytes": manifest["totals"]["bytes"],
-            "vram_bytes": manifest["totals"]["vram_bytes"], "deferred_mlp": dm["mode"],
-            **{k: q.get(k) for k in ("baked_psnr", "trained_psnr", "baked_psnr_offpath",
-                                     "trained_psnr_offpath", "baked_vs_trained_psnr", "baked_psnr_quarter",
-                                     "background_px_in_footprint", "background_px_in_footprint_trained")},
-            "left_out": len(left_out),
-            "render_s_per_view": float(np.mean(times)) if times else None, "wall_s": time.perf_counter() - t_start}
+    if recipe.eval_max_views <= 0 or not scene.eval:
+        return report, times
+    validate_manifest(manifest, str(out / "manifest.json"))
+    _, blocks = load_scene_blocks(out, manifest)
+    fields = _trained_fields(inputs, manifest)
+    offpath = {c.name for c in scene.eval_offpath}
+    chosen = (scene.eval_interleaved[: recipe.eval_max_views]
+              + scene.eval_offpath[: recipe.eval_max_views])
+    for cam in chosen:
+        t0 = time.perf_counter()
+        seen = footprint_pixels(cam, part)
+        view = {"camera": cam.name, "offpath": cam.name in offpath,
+                **_score_view(out, manifest, blocks, fields, cam, recipe.eval_scale, seen)}
+        view["quarter"] = _score_view(out, manifest, blocks, fields, cam, recipe.eval_scale / 4, seen)
+        times.append(time.perf_counter() - t0)
+        report["views"].append(view)
+    manifest["quality"] = _quality(report["views"], recipe.eval_scale)
+    return report, times
 
 
 def check_scene(quality: dict, views: list[dict], min_psnr: float) -> None:
@@ -428,7 +459,7 @@ def _trained_fields(inputs: dict, manifest: dict) -> dict | None:
     if not subs:
         return None
     from workers.bake import SubModelSource, source_field_fn
-    from workers.train_block import load_submodel
+    from workers.submodel import load_submodel
 
     out = {}
     for b in manifest["blocks"]:

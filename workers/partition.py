@@ -469,18 +469,8 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     B = _Builder(scene, r, all_levels)
     left_out: list[dict] = []
     grid_desc = _grid_desc(r, lv0)
-
-    # cheap early refusal of a hopeless grid: even the nearest camera sees a cell at too few pixels
-    side0 = math.sqrt(lv0.cell[0] * lv0.cell[1])
-    zlo, zhi = B.z_default
-    box_lo, box_hi = np.array([lo[0], lo[1], min(zlo, 0.0)]), np.array([hi[0], hi[1], max(zhi, 0.0)])
     Cs = np.array([cams[k].center for k in train])
-    dist = np.linalg.norm(np.maximum(0.0, np.maximum(box_lo - Cs, Cs - box_hi)), axis=1)
-    f = np.array([math.sqrt(cams[k].fx * cams[k].fy) for k in train])
-    best = float(np.max(f * side0 / np.maximum(dist, 1e-300)))
-    if best < r.min_block_pixels:
-        raise BadInput(f"{grid_desc}: a block spans at most {best:.1f} pixels in any view (expected >= "
-                       f"{r.min_block_pixels:g}); the grid is finer than the cameras can support")
+    _refuse_hopeless_grid(r, B, cams, train, Cs, lo, hi, lv0, grid_desc)
 
     # level 0 before merging: which training cameras see each cell, with how many rays
     cells0 = [(i, j) for i in range(lv0.nx) for j in range(lv0.ny)]
@@ -488,41 +478,90 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     ids0 = list(geo0)
     counts0 = B.seen_counts(train, [geo0[b] for b in ids0])
 
-    # levels of detail
-    n_struct = len(all_levels)
+    n_levels, lod_info = _lod_levels(r, len(all_levels), [geo0[b] for b in ids0], counts0, Cs, grid_desc, left_out)
+    levels = all_levels[:n_levels]
+    spans, geos = _merge_weak_blocks(r, B, train, geo0, counts0, n_levels, grid_desc, left_out)
+    final, children = _coarse_levels(B, levels, spans, geos, left_out)
+    blocks = _blocks(final, children)
+    part = Partition(levels, blocks, left_out)
+    by_level = [[k for k, b in enumerate(blocks) if b.level == l] for l in range(n_levels)]
+    boxes = [np.array([final[k][1].prism for k in ks]) for ks in by_level]
+
+    with staged(Path(out)) as tmp:
+        total_px, unassigned_px = _assign_rays(r, B, cams, sorted(train + evals), part, by_level, boxes, tmp / "masks")
+        worst = min((b for b in blocks if b.level == 0 and b.cameras), key=lambda b: b.view_px, default=None)
+        if worst is not None and worst.view_px < r.min_block_pixels:
+            raise BadInput(f"{grid_desc}: block {worst.id} spans at most {worst.view_px:.1f} pixels in "
+                           f"the views that see it (expected >= {r.min_block_pixels:g}); the grid is finer "
+                           "than the cameras can support")
+        sha = hashlib.sha256((Path(inputs["scene"]) / "scene.json").read_bytes()).hexdigest()
+        part.meta = {"grid": [lv0.nx, lv0.ny], "footprint": {"min": lo.tolist(), "max": hi.tolist()},
+                     "image_sizes": [[c.width, c.height] for c in cams], "scene_sha256": sha,
+                     "lod": lod_info, "recipe": to_dict(r),
+                     "unassigned_ray_fraction": unassigned_px / max(total_px, 1)}
+        part.save(tmp)
+    return {"n_levels": n_levels, "n_blocks": len(blocks),
+            "blocks_per_level": [len(ks) for ks in by_level],
+            "n_rays": int(sum(b.n_rays for b in blocks if b.level == 0)),
+            "unassigned_ray_fraction": unassigned_px / max(total_px, 1),
+            "n_left_out": len(left_out), "grid": [lv0.nx, lv0.ny]}
+
+
+def _refuse_hopeless_grid(r: Recipe, B: _Builder, cams, train: list[int], Cs: np.ndarray, lo: np.ndarray,
+                          hi: np.ndarray, lv0: Level, grid_desc: str) -> None:
+    """Cheap early refusal of a hopeless grid: even the nearest camera sees a cell at too few pixels."""
+    side0 = math.sqrt(lv0.cell[0] * lv0.cell[1])
+    zlo, zhi = B.z_default
+    box_lo, box_hi = np.array([lo[0], lo[1], min(zlo, 0.0)]), np.array([hi[0], hi[1], max(zhi, 0.0)])
+    dist = np.linalg.norm(np.maximum(0.0, np.maximum(box_lo - Cs, Cs - box_hi)), axis=1)
+    f = np.array([math.sqrt(cams[k].fx * cams[k].fy) for k in train])
+    best = float(np.max(f * side0 / np.maximum(dist, 1e-300)))
+    if best < r.min_block_pixels:
+        raise BadInput(f"{grid_desc}: a block spans at most {best:.1f} pixels in any view (expected >= "
+                       f"{r.min_block_pixels:g}); the grid is finer than the cameras can support")
+
+
+def _lod_levels(r: Recipe, n_struct: int, geos0: list[_Geo], counts0: np.ndarray, Cs: np.ndarray, grid_desc: str,
+                left_out: list[dict]) -> tuple[int, dict]:
+    """How many of the ``n_struct`` possible levels to build (see the module doc), and the viewing
+    distances that decided it; the levels left out are said in ``left_out``."""
     lod_info: dict = {}
     if n_struct == 1:
-        n_levels = 1
         left_out.append({"what": "LOD levels", "reason": "the scene fits one block"})
+        return 1, lod_info
+    if r.lod == "none":
+        n_levels = 1
+        reasons = {l: "lod: none" for l in range(1, n_struct)}
     else:
-        if r.lod == "none":
-            n_levels = 1
-            reasons = {l: "lod: none" for l in range(1, n_struct)}
-        else:
-            ci, bi = np.nonzero(counts0)
-            if len(ci) == 0:
-                raise BadInput(f"{grid_desc}: no training camera sees the footprint")
-            centers = np.array([[(g.cell[0] + g.cell[1]) / 2, (g.cell[2] + g.cell[3]) / 2,
-                                 (g.z_range[0] + g.z_range[1]) / 2] for g in (geo0[b] for b in ids0)])
-            d = np.linalg.norm(Cs[ci] - centers[bi], axis=1)
-            w = counts0[ci, bi]
-            d_lo = _weighted_quantile(d, w, r.lod_quantile)
-            d_hi = _weighted_quantile(d, w, 1.0 - r.lod_quantile)
-            ratio = d_hi / max(d_lo, 1e-300)
-            needed = 1 + int(math.floor(math.log2(max(ratio, 1.0))))
-            lod_info = {"d_lo": d_lo, "d_hi": d_hi, "levels_needed": needed}
-            target = n_struct if r.lod == "full" else needed
-            n_levels = min(n_struct, target, r.max_levels)
-            reasons = {l: (f"max_levels {r.max_levels}" if l < target else
-                           f"no viewing distance needs it (ray-weighted camera-to-block distances "
-                           f"{d_lo:.3g} .. {d_hi:.3g}, ratio {ratio:.2f} < {2 ** l})")
-                       for l in range(n_levels, n_struct)}
-        for l in range(n_levels, n_struct):
-            left_out.append({"what": f"LOD level {l}", "reason": reasons[l]})
-    levels = all_levels[:n_levels]
+        ci, bi = np.nonzero(counts0)
+        if len(ci) == 0:
+            raise BadInput(f"{grid_desc}: no training camera sees the footprint")
+        centers = np.array([[(g.cell[0] + g.cell[1]) / 2, (g.cell[2] + g.cell[3]) / 2,
+                             (g.z_range[0] + g.z_range[1]) / 2] for g in geos0])
+        d = np.linalg.norm(Cs[ci] - centers[bi], axis=1)
+        w = counts0[ci, bi]
+        d_lo = _weighted_quantile(d, w, r.lod_quantile)
+        d_hi = _weighted_quantile(d, w, 1.0 - r.lod_quantile)
+        ratio = d_hi / max(d_lo, 1e-300)
+        needed = 1 + int(math.floor(math.log2(max(ratio, 1.0))))
+        lod_info = {"d_lo": d_lo, "d_hi": d_hi, "levels_needed": needed}
+        target = n_struct if r.lod == "full" else needed
+        n_levels = min(n_struct, target, r.max_levels)
+        reasons = {l: (f"max_levels {r.max_levels}" if l < target else
+                       f"no viewing distance needs it (ray-weighted camera-to-block distances "
+                       f"{d_lo:.3g} .. {d_hi:.3g}, ratio {ratio:.2f} < {2 ** l})")
+                   for l in range(n_levels, n_struct)}
+    for l in range(n_levels, n_struct):
+        left_out.append({"what": f"LOD level {l}", "reason": reasons[l]})
+    return n_levels, lod_info
 
-    # min-cameras rule on level 0: merge into a full-edge neighbour (inside the LOD parent), else drop
+
+def _merge_weak_blocks(r: Recipe, B: _Builder, train: list[int], geo0: dict[str, _Geo], counts0: np.ndarray,
+                       n_levels: int, grid_desc: str, left_out: list[dict]) -> tuple[dict, dict]:
+    """The min-cameras rule on level 0: a block seen by too few cameras is merged into a full-edge
+    neighbour (inside its LOD parent), else dropped. Returns the final blocks' spans and geometry."""
     min_rays = r.min_rays_per_camera
+    ids0 = list(geo0)
     spans = {b: geo0[b].span for b in ids0}
     geos = dict(geo0)
     seen = {b: int(np.count_nonzero(counts0[:, k] >= min_rays)) for k, b in enumerate(ids0)}
@@ -569,8 +608,13 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     if not spans:
         raise BadInput(f"{grid_desc}: every block is seen by fewer than min_cameras {r.min_cameras} "
                        "training cameras")
+    return spans, geos
 
-    # coarse levels: a cell with at least one child block
+
+def _coarse_levels(B: _Builder, levels: list[Level], spans: dict, geos: dict[str, _Geo],
+                   left_out: list[dict]) -> tuple[list[tuple[str, _Geo]], dict[str, list[str]]]:
+    """Every final block, level by level (a coarse cell with at least one child block), and each
+    coarse block's children."""
     final: list[tuple[str, _Geo]] = sorted(((b, geos[b]) for b in spans), key=lambda t: t[1].span)
     children: dict[str, list[str]] = {}
     prev = final
@@ -587,8 +631,11 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
                 children[bid] = kids
         final += cur
         prev = cur
+    return final, children
 
-    # ray assignment of every final block, every camera; masks streamed into one npz per block
+
+def _blocks(final: list[tuple[str, _Geo]], children: dict[str, list[str]]) -> list[Block]:
+    """The partition's blocks (frame, children and parent), before their rays are assigned."""
     blocks = []
     for bid, g in final:
         x0, x1, y0, y1 = g.cell
@@ -600,78 +647,67 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     parent = {c: p for p, kids in children.items() for c in kids}
     for b in blocks:
         b.parent = parent.get(b.id)
-    part = Partition(levels, blocks, left_out)
-    by_level = [[k for k, b in enumerate(blocks) if b.level == l] for l in range(n_levels)]
-    boxes = [np.array([final[k][1].prism for k in ks]) for ks in by_level]
+    return blocks
+
+
+def _assign_rays(r: Recipe, B: _Builder, cams, cameras: list[int], part: Partition, by_level: list[list[int]],
+                 boxes: list[np.ndarray], masks: Path) -> tuple[int, int]:
+    """Ray assignment of every block, every camera: the masks streamed into one npz per block under
+    ``masks``, and each block's cameras, rays and best view size (``view_px``) filled in. Returns the
+    training pixels and those no level-0 block trains."""
+    blocks, levels, min_rays = part.blocks, part.levels, r.min_rays_per_camera
     total_px = unassigned_px = 0
     seen_px = np.zeros(len(blocks))  # best view size (level 0 check)
-
-    with staged(Path(out)) as tmp:
-        (tmp / "masks").mkdir()
-        writers = [_NpzWriter(tmp / "masks" / f"{b.id}.npz") for b in blocks]
-        try:
-            for k in sorted(train + evals):
-                cam = cams[k]
-                o, d = B.rays(k)
-                is_train = cam.split == "train"
-                assigned0 = None
-                for l, ks in enumerate(by_level):
-                    lv = levels[l]
-                    hit = prism_hits(o, d, boxes[l])
-                    cnt = hit.sum(0)
-                    far_owner = None
-                    if r.far_rays:
-                        nohit = ~hit.any(1)
-                        ic = int(np.clip(np.searchsorted(lv.edges(0)[1:-1], o[0], side="right"), 0, lv.nx - 1))
-                        jc = int(np.clip(np.searchsorted(lv.edges(1)[1:-1], o[1], side="right"), 0, lv.ny - 1))
-                        fi = np.where(d[:, 0] > 0, lv.nx - 1, np.where(d[:, 0] < 0, 0, ic))
-                        fj = np.where(d[:, 1] > 0, lv.ny - 1, np.where(d[:, 1] < 0, 0, jc))
-                        far_owner = np.where(nohit, part._tables[l][fi, fj], -1)
-                    level_assigned = np.zeros(len(d), dtype=bool)
-                    for a, bk in enumerate(ks):
-                        if cnt[a] < min_rays:
-                            continue
-                        m = hit[:, a] if far_owner is None else hit[:, a] | (far_owner == bk)
-                        level_assigned |= m
-                        writers[bk].add(f"cam_{k}", np.packbits(m))
-                        b = blocks[bk]
-                        if is_train:
-                            n = int(m.sum())
-                            b.cameras.append(k)
-                            b.camera_rays.append(n)
-                            b.n_rays += n
-                            dist = float(np.linalg.norm(np.asarray(b.center) - o))
-                            x0, x1, y0, y1 = b.cell
-                            px = math.sqrt(cam.fx * cam.fy) * math.sqrt((x1 - x0) * (y1 - y0)) / max(dist, 1e-300)
-                            seen_px[bk] = max(seen_px[bk], px)
-                        else:
-                            b.eval_cameras.append(k)
-                    if l == 0:
-                        assigned0 = level_assigned
-                if is_train:
-                    total_px += len(d)
-                    unassigned_px += int(np.count_nonzero(~assigned0))
-        finally:
-            for w in writers:
-                w.close()
-        for bk, b in enumerate(blocks):
-            b.view_px = float(seen_px[bk])
-        worst = min((b for b in blocks if b.level == 0 and b.cameras), key=lambda b: b.view_px, default=None)
-        if worst is not None and worst.view_px < r.min_block_pixels:
-            raise BadInput(f"{grid_desc}: block {worst.id} spans at most {worst.view_px:.1f} pixels in "
-                           f"the views that see it (expected >= {r.min_block_pixels:g}); the grid is finer "
-                           "than the cameras can support")
-        sha = hashlib.sha256((Path(inputs["scene"]) / "scene.json").read_bytes()).hexdigest()
-        part.meta = {"grid": [lv0.nx, lv0.ny], "footprint": {"min": lo.tolist(), "max": hi.tolist()},
-                     "image_sizes": [[c.width, c.height] for c in cams], "scene_sha256": sha,
-                     "lod": lod_info, "recipe": to_dict(r),
-                     "unassigned_ray_fraction": unassigned_px / max(total_px, 1)}
-        part.save(tmp)
-    return {"n_levels": n_levels, "n_blocks": len(blocks),
-            "blocks_per_level": [len(ks) for ks in by_level],
-            "n_rays": int(sum(b.n_rays for b in blocks if b.level == 0)),
-            "unassigned_ray_fraction": unassigned_px / max(total_px, 1),
-            "n_left_out": len(left_out), "grid": [lv0.nx, lv0.ny]}
+    masks.mkdir()
+    writers = [_NpzWriter(masks / f"{b.id}.npz") for b in blocks]
+    try:
+        for k in cameras:
+            cam = cams[k]
+            o, d = B.rays(k)
+            is_train = cam.split == "train"
+            assigned0 = None
+            for l, ks in enumerate(by_level):
+                lv = levels[l]
+                hit = prism_hits(o, d, boxes[l])
+                cnt = hit.sum(0)
+                far_owner = None
+                if r.far_rays:
+                    nohit = ~hit.any(1)
+                    ic = int(np.clip(np.searchsorted(lv.edges(0)[1:-1], o[0], side="right"), 0, lv.nx - 1))
+                    jc = int(np.clip(np.searchsorted(lv.edges(1)[1:-1], o[1], side="right"), 0, lv.ny - 1))
+                    fi = np.where(d[:, 0] > 0, lv.nx - 1, np.where(d[:, 0] < 0, 0, ic))
+                    fj = np.where(d[:, 1] > 0, lv.ny - 1, np.where(d[:, 1] < 0, 0, jc))
+                    far_owner = np.where(nohit, part._tables[l][fi, fj], -1)
+                level_assigned = np.zeros(len(d), dtype=bool)
+                for a, bk in enumerate(ks):
+                    if cnt[a] < min_rays:
+                        continue
+                    m = hit[:, a] if far_owner is None else hit[:, a] | (far_owner == bk)
+                    level_assigned |= m
+                    writers[bk].add(f"cam_{k}", np.packbits(m))
+                    b = blocks[bk]
+                    if is_train:
+                        n = int(m.sum())
+                        b.cameras.append(k)
+                        b.camera_rays.append(n)
+                        b.n_rays += n
+                        dist = float(np.linalg.norm(np.asarray(b.center) - o))
+                        x0, x1, y0, y1 = b.cell
+                        px = math.sqrt(cam.fx * cam.fy) * math.sqrt((x1 - x0) * (y1 - y0)) / max(dist, 1e-300)
+                        seen_px[bk] = max(seen_px[bk], px)
+                    else:
+                        b.eval_cameras.append(k)
+                if l == 0:
+                    assigned0 = level_assigned
+            if is_train:
+                total_px += len(d)
+                unassigned_px += int(np.count_nonzero(~assigned0))
+    finally:
+        for w in writers:
+            w.close()
+    for bk, b in enumerate(blocks):
+        b.view_px = float(seen_px[bk])
+    return total_px, unassigned_px
 
 
 def main(argv: list[str] | None = None) -> int:

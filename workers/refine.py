@@ -1,12 +1,12 @@
 """Stage ``refine``: every submodel of every level + ONE shared deferred MLP, trained jointly with
-block-based volume rendering on the photos (DESIGN §2, §4, City-on-Web's joint refinement).
+block-based volume rendering on the photos (docs/design.md §7.3, §5; City-on-Web's joint refinement).
 
 Inputs: ``scene``, ``partition`` and one ``model:<id>`` per block of every level of the partition
 (a train_block folder for level 0, a lod_distill folder for coarser levels; a model set is accepted
-too, see :func:`submodel_folder`). Output, a **model set**:
+too, see ``workers.submodel.submodel_folder``). Output, a **model set**:
 
 - ``blocks/<id>/`` for every block: a valid submodel folder (``model.safetensors``, ``model.json``,
-  ``log.jsonl``; ``workers.train_block.load_submodel`` loads it) whose deferred MLP weights ARE the
+  ``log.jsonl``; ``workers.submodel.load_submodel`` loads it) whose deferred MLP weights ARE the
   shared MLP's (``model.json`` says ``deferred_mlp.shared: true``), so bake writes the shared weights
   into every block and package sees one MLP;
 - ``deferred_mlp.safetensors`` (the MLP's tensors) and ``deferred_mlp.json`` (MERF's
@@ -46,36 +46,39 @@ at that resolution a level-L texel covers at least one pixel, package's handover
 ``handover_pixels = 1``), photos box-filtered to the same size.
 
 Near bound of every camera's rays: as train_block, 0.8 x the distance of the nearest visible sparse
-point (``workers.train_block.sparse_depth_targets`` in the world frame).
+point (``workers.rays.NearBounds``).
 
-Planner helpers: :func:`needs_refine` (a scene with at most one block per level has no seams and no
-joint stage), :func:`refine_inputs` (the input names and the nodes producing them),
-:func:`submodel_folder` (a block's submodel inside a model set or a plain submodel folder).
+A partition with at most one block per level has no seams: the planner leaves the stage out
+(``orchestrator.plan.needs_refine``, which also names the inputs and the nodes producing them), and
+the stage refuses it.
+
+The phases of :func:`run`: :func:`resume` from a checkpoint, the evaluations before refinement and
+after phase 1 (:func:`record`), :meth:`Refiner.phase1`, :func:`joint_phase` (phase 2), the last
+evaluation and :func:`write_model_set`.
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import math
 import sys
-import tempfile
 import time
-import zlib
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
-import numpy as np
 import torch
 
 from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
-                            describe, doc, empty_output, load_recipe, need, read_json, to_dict, write_json)
+                            describe, doc, empty_output, load_recipe, need, read_json, save_tensors, to_dict,
+                            write_json)
+from workers.rays import BlockMasks, NearBounds, View, evaluate_cut, load_rays, make_view, viewer_scale, z_slab
+from workers.submodel import (Log, configure, freeze, inputs_digest, load_block_model, load_checkpoint,
+                              parse_models, partition_keys, placed, save_checkpoint, submodel_folder, write_submodel)
 
 STAGE = "refine"
 VERSION = 1
-MODEL_FORMAT = "cityweb.submodel/1"
 MODEL_SET_FORMAT = "cityweb.modelset/1"
 MLP_FORMAT = "cityweb.deferred_mlp/1"
 CKPT_FORMAT = "cityweb.refine.ckpt/1"
@@ -132,466 +135,17 @@ class Recipe:
         need(self, self.ckpt_every >= 0, "ckpt_every", ">= 0")
 
 
-def recipe_digest(recipe: Any) -> str:
-    return hashlib.sha256(json.dumps(to_dict(recipe), sort_keys=True).encode()).hexdigest()
-
-
-def inputs_digest(recipe: Any, folders: dict[str, Path]) -> str:
-    """What a checkpoint must match: the recipe and the model.json of every input submodel."""
-    h = hashlib.sha256(recipe_digest(recipe).encode())
-    for k in sorted(folders):
-        h.update(k.encode())
-        h.update((Path(folders[k]) / "model.json").read_bytes())
-    return h.hexdigest()
-
-
-# ------------------------------------------------------------------------------- planner helpers
-
-
-def _partition_blocks(partition: Any) -> list[dict]:
-    """Blocks as dicts ({id, level, children, ...}) from a Partition, a partition.json dict or a folder."""
-    if isinstance(partition, (str, Path)):
-        partition = read_json(Path(partition) / "partition.json", "partition.json")
-    if isinstance(partition, dict):
-        return [dict(b) for b in partition.get("blocks", [])]
-    return [{"id": b.id, "level": int(b.level), "children": list(b.children), "parent": b.parent}
-            for b in partition.blocks]
-
-
-def needs_refine(partition: Any) -> tuple[bool, str]:
-    """Whether the scene needs the joint stage, and why (the planner's decision; pure).
-
-    Joint refinement makes blocks agree where they meet and gives every block one shared MLP; a
-    partition with at most one block per level has no seam and no compositing."""
-    blocks = _partition_blocks(partition)
-    per_level: dict[int, int] = {}
-    for b in blocks:
-        per_level[int(b["level"])] = per_level.get(int(b["level"]), 0) + 1
-    if not blocks:
-        return False, "the partition has no blocks"
-    if max(per_level.values()) <= 1:
-        if len(blocks) == 1:
-            return False, "the scene fits one block: no compositing, no joint refinement"
-        return False, "one block per level: no seams to refine"
-    n0 = per_level.get(0, 0)
-    return True, (f"{n0} level-0 blocks meet at seams; {len(blocks)} submodels over {len(per_level)} "
-                  f"level{'s' if len(per_level) != 1 else ''} share one deferred MLP")
-
-
-def producer(block: dict) -> str:
-    """Graph node that produces a block's submodel: train_block[<id>] (level 0) or lod_distill[<id>]."""
-    return f"{'train_block' if int(block['level']) == 0 else 'lod_distill'}[{block['id']}]"
-
-
-def refine_inputs(partition: Any) -> dict[str, str]:
-    """Inputs of the refine node: input name -> producing node (``scene``/``partition`` included)."""
-    out = {"scene": "ingest", "partition": "partition"}
-    for b in _partition_blocks(partition):
-        out[f"model:{b['id']}"] = producer(b)
-    return out
-
-
-def submodel_folder(models_dir: Path | str, block_id: str | None = None) -> Path:
-    """The submodel folder of ``block_id``: inside a model set (``blocks/<id>/``), or ``models_dir``
-    itself when it is a single submodel folder (a scene with no refine). BadInput otherwise."""
-    root = Path(models_dir)
-    if (root / "model.json").is_file():
-        if block_id is not None:
-            got = read_json(root / "model.json", "model.json").get("block")
-            if got != block_id:
-                raise BadInput(f"{root / 'model.json'}: block {got!r}, expected {block_id!r}")
-        return root
-    if (root / "blocks").is_dir():
-        if block_id is None:
-            raise BadInput(f"{root}: a model set; name the block")
-        sub = root / "blocks" / block_id
-        if not (sub / "model.json").is_file():
-            have = sorted(p.name for p in (root / "blocks").iterdir() if p.is_dir())
-            raise BadInput(f"{root}: model set has no block {block_id!r} (blocks: {', '.join(have)})")
-        return sub
-    raise BadInput(f"{root}: neither a submodel folder (model.json) nor a model set (blocks/)")
-
-
-# ------------------------------------------------------------------------- shared worker helpers
-
-
-def configure() -> tuple[int, torch.device]:
-    from workers.train_block import _device, configure_threads
-
-    torch.set_flush_denormal(True)
-    return configure_threads(), _device()
-
-
-def placed(block, model, keep=None):
-    """``citymath.composite.Placed`` of a partition block (frame and owned box from the partition)."""
-    from citymath.composite import Placed
-
-    return Placed(model, block.center, block.scale, block.owned, block.id, keep)
-
-
-def load_model(folder: Path, block, where: str, device) -> Any:
-    """load_submodel + a check that it is this block's (id and local frame)."""
-    from workers.train_block import load_submodel
-
-    m = load_submodel(folder, device)
-    got = m.meta.get("block")
-    if got != block.id:
-        raise BadInput(f"{Path(folder) / 'model.json'}: block {got!r}, expected {block.id!r} (input {where})")
-    c = np.asarray(m.meta.get("center"), dtype=np.float64)
-    if c.shape != (3,) or not np.allclose(c, block.center, rtol=0, atol=1e-6 * max(1.0, float(np.abs(c).max()))) \
-            or not math.isclose(float(m.meta.get("scale")), block.scale, rel_tol=1e-9):
-        raise BadInput(f"{Path(folder) / 'model.json'}: local frame differs from the partition's for block "
-                       f"{block.id!r} (input {where})")
-    return m
-
-
-def freeze(model) -> None:
-    model.requires_grad_(False)
-    model.eval()
-
-
-@dataclass
-class RaySet:
-    """World rays (float64 origins and unit directions), their photo colours and near bounds."""
-
-    o: torch.Tensor
-    d: torch.Tensor
-    rgb: torch.Tensor
-    near: torch.Tensor
-
-    def __len__(self) -> int:
-        return int(self.o.shape[0])
-
-    def take(self, idx: torch.Tensor) -> "RaySet":
-        return RaySet(self.o[idx], self.d[idx], self.rgb[idx], self.near[idx])
-
-
-class NearBounds:
-    """Per-camera near bound (world units) as train_block computes it: 0.8 x the distance of the
-    nearest sparse point visible in the view (z-buffer test, ``workers.train_block.sparse_depth_targets``
-    in the world frame; train_block's extra height-field test is skipped: it only removes points behind
-    nearer ones, which never hold the minimum). 0 for a view that sees no point."""
-
-    def __init__(self, scene):
-        self.scene = scene
-        self.pts = np.asarray(scene.points, dtype=np.float64).reshape(-1, 3)
-        self._cache: dict[int, float] = {}
-
-    def __call__(self, k: int) -> float:
-        from workers.train_block import sparse_depth_targets
-
-        if k not in self._cache:
-            _, near = sparse_depth_targets(self.pts, self.scene.cameras[k], np.zeros(3), 1.0, None)
-            self._cache[k] = float(near)
-        return self._cache[k]
-
-
-def near_bounds(scene, part=None) -> NearBounds:
-    return NearBounds(scene)
-
-
-def load_rays(scene, part, cameras: list[int], masks: dict[int, np.ndarray], near: NearBounds) -> RaySet:
-    """Rays of ``cameras`` at the pixels of ``masks[k]`` (bool HxW)."""
-    o_all, d_all, c_all, n_all = [], [], [], []
-    for k in cameras:
-        m = masks.get(k)
-        if m is None or not m.any():
-            continue
-        cam = scene.cameras[k]
-        img = cam.load_image()
-        if img.shape[:2] != (cam.height, cam.width):
-            raise BadInput(f"{cam.image_path()}: image is {img.shape[1]}x{img.shape[0]}, expected "
-                           f"{cam.width}x{cam.height}")
-        o, d = cam.rays()
-        o_all.append(o[m])
-        d_all.append(d[m])
-        c_all.append(img[m])
-        n_all.append(np.full(int(m.sum()), near(k)))
-    if not o_all:
-        return RaySet(torch.zeros(0, 3, dtype=torch.float64), torch.zeros(0, 3, dtype=torch.float64),
-                      torch.zeros(0, 3), torch.zeros(0, dtype=torch.float64))
-    return RaySet(torch.from_numpy(np.concatenate(o_all)), torch.from_numpy(np.concatenate(d_all)),
-                  torch.from_numpy(np.concatenate(c_all)).float(), torch.from_numpy(np.concatenate(n_all)))
-
-
-def block_mask(part, block_id: str, k: int) -> np.ndarray:
-    path = Path(part.root) / "masks" / f"{block_id}.npz"
-    try:
-        return part.mask(block_id, k)
-    except FileNotFoundError:
-        raise BadInput(f"{path}: mask file of block {block_id!r} not found") from None
-    except KeyError:
-        raise BadInput(f"{path}: no mask 'cam_{k}'") from None
-    except (OSError, ValueError, zlib.error) as e:
-        raise BadInput(f"{path}: cannot read the block's pixel masks ({e})") from None
-
-
-@dataclass
-class View:
-    """One held-out view at some image scale: photo, world rays of every pixel, near bound."""
-
-    name: str
-    camera: int
-    scale: float
-    image: torch.Tensor  # (H, W, 3)
-    o: torch.Tensor  # (H*W, 3) float64
-    d: torch.Tensor
-    near: float
-    mask: torch.Tensor | None = None  # (H, W) bool: pixels that count (None: all)
-
-
-def make_view(scene, k: int, scale: float, near: NearBounds, mask: np.ndarray | None = None) -> View:
-    cam = scene.cameras[k]
-    img = cam.load_image(scale)
-    o, d = cam.rays(scale)
-    h, w = img.shape[:2]
-    return View(cam.name, k, float(scale), torch.from_numpy(np.ascontiguousarray(img)).float(),
-                torch.from_numpy(o.reshape(-1, 3)), torch.from_numpy(d.reshape(-1, 3)), near(k),
-                None if mask is None else torch.from_numpy(mask.reshape(h, w)))
-
-
-def box_distance(p: np.ndarray, block) -> float:
-    """Euclidean distance from p to the block's box (cell x z range; 0 inside), as the viewer's LOD cut."""
-    lo = np.array([block.cell[0], block.cell[2], block.z_range[0]], dtype=np.float64)
-    hi = np.array([block.cell[1], block.cell[3], block.z_range[1]], dtype=np.float64)
-    return float(np.linalg.norm(np.maximum(0.0, np.maximum(lo - p, p - hi))))
-
-
-def voxel_size(model, block) -> float:
-    """World size of the finest baked texel of a block: 4 / (res * scale), res = T (or S)."""
-    cfg = model.cfg
-    res = cfg.triplane_resolution or cfg.grid_resolution
-    return 4.0 / (res * float(block.scale))
-
-
-def viewer_scale(cam, blocks, models: dict) -> tuple[float, float]:
-    """(image scale, handover distance) at which the viewer (focal length of ``cam``, 1 texel per pixel)
-    would use the level of ``blocks``: s = min(1, dist / handover), dist = nearest block box."""
-    f = math.sqrt(cam.fx * cam.fy)
-    hand = max(voxel_size(models[b.id], b) for b in blocks) * f
-    dist = min(box_distance(cam.center, b) for b in blocks)
-    return min(1.0, max(dist, 1e-9) / hand), hand
-
-
-def z_slab(blocks) -> tuple[float, float]:
-    return min(float(b.z_range[0]) for b in blocks), max(float(b.z_range[1]) for b in blocks)
-
-
-@torch.no_grad()
-def evaluate_cut(cut, views: list[View], mlp, early_stop: float = 1e-4, seam_boxes=None, slab=None,
-                 chunk: int = 8192, device="cpu", targets: list | None = None, preds: list | None = None) -> dict:
-    """PSNR (mean over views, pooled), SSIM and, with ``seam_boxes``/``slab``, the seam PSNR (pooled
-    over pixels whose ray crosses >= 2 of those prisms inside the slab) of a cut on ``views``.
-    ``targets``: images to compare with instead of the photos; ``preds``: a list that receives the
-    renders (H, W, 3)."""
-    from citymath.composite import composite, seam_mask
-    from citymath.metrics import mse_to_psnr, psnr, ssim
-
-    ps, ss = [], []
-    se = n = 0.0
-    se_seam = n_seam = se_in = n_in = 0.0
-    n_px = 0
-    for i, v in enumerate(views):
-        h, w = v.image.shape[:2]
-        out = composite(cut, v.o.to(device), v.d.to(device), v.near, 1.0, mlp, early_stop=early_stop, chunk=chunk)
-        pred = out["rgb"].clamp(0, 1).cpu().view(h, w, 3)
-        if preds is not None:
-            preds.append(pred)
-        gt = v.image if targets is None else targets[i]
-        m = v.mask if v.mask is not None else torch.ones(h, w, dtype=torch.bool)
-        if not bool(m.any()):
-            continue
-        err = ((pred - gt) ** 2).sum(-1)  # (H, W)
-        ps.append(psnr(pred, gt, m))
-        ss.append(ssim(pred, gt, None if v.mask is None else m))
-        se += float(err[m].sum())
-        n += 3.0 * float(m.sum())
-        n_px += int(m.sum())
-        if seam_boxes is not None:
-            sm = seam_mask(v.o, v.d, torch.full((h * w,), v.near, dtype=torch.float64), seam_boxes,
-                           slab[0], slab[1]).view(h, w) & m
-            se_seam += float(err[sm].sum())
-            n_seam += 3.0 * float(sm.sum())
-            se_in += float(err[m & ~sm].sum())
-            n_in += 3.0 * float((m & ~sm).sum())
-    res = {"psnr": float(np.mean(ps)) if ps else None, "ssim": float(np.mean(ss)) if ss else None,
-           "psnr_pooled": mse_to_psnr(se / n) if n else None, "views": len(ps), "pixels": n_px}
-    if seam_boxes is not None:
-        res["seam_psnr"] = mse_to_psnr(se_seam / n_seam) if n_seam else None
-        res["seam_mse"] = se_seam / n_seam if n_seam else None
-        res["seam_pixels"] = int(n_seam // 3)
-        res["nonseam_psnr"] = mse_to_psnr(se_in / n_in) if n_in else None
-    return res
-
-
-# -------------------------------------------------------------------------- submodel folders
-
-
-def write_submodel_folder(out: Path, model, block, *, stage: str, stage_version: int, metrics: dict,
-                          recipe: dict, base: dict | None = None, extra: dict | None = None,
-                          log_lines: list[dict] | None = None) -> None:
-    """A submodel folder exactly like train_block's (``load_submodel`` loads it): weights with the
-    occupancy grid, ``model.json`` (architecture, block id, local frame, sampling, occupancy, metrics,
-    recipe; other keys of ``base``, the source's model.json, kept) and ``log.jsonl``."""
-    from safetensors.torch import save_file
-
-    from citymath.field import N_CHANNELS, PLANE_AXES, RANGE_DENSITY, RANGE_FEATURES
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    model.field.set_level_fraction(1.0)
-    t = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    occ = model.occupancy
-    t["occupancy.density"] = occ.density.detach().cpu().float().contiguous()
-    t["occupancy.occupied"] = occ.occupied.to(torch.uint8).cpu().contiguous()
-    save_file(t, str(out / "model.safetensors"), metadata={"format": MODEL_FORMAT, "block": block.id})
-    meta = dict(base or {})
-    meta.update({
-        "format": MODEL_FORMAT, "stage": stage, "stage_version": stage_version, "block": block.id,
-        "level": int(block.level),
-        "local_frame": {"center": [float(v) for v in block.center], "scale": float(block.scale),
-                        "rule": "local = (world - center) * scale (float64 subtraction first)"},
-        "cell": [float(v) for v in block.cell], "z_range": [float(v) for v in block.z_range],
-        "owned": [None if v is None else float(v) for v in block.owned],
-        "field": model.cfg.to_json(),
-        "channels": ["density", "r", "g", "b", "f0", "f1", "f2", "f3"][:N_CHANNELS],
-        "range_density": list(RANGE_DENSITY), "range_features": list(RANGE_FEATURES),
-        "activation": {"density": "exp(clamp(v, -14, 14) - 1)", "rgb": "sigmoid", "features": "sigmoid"},
-        "plane_axes": [list(a) for a in PLANE_AXES],
-        "contracted_coordinates": "MERF contraction of block-local points, [-2, 2]^3, training axes",
-        "sampling": {**dict((base or {}).get("sampling", {})), "step_contracted": float(model.step)},
-        "occupancy": {"resolution": occ.resolution,
-                      "threshold": occ.threshold if math.isfinite(occ.threshold) else
-                      float((base or {}).get("occupancy", {}).get("threshold", 0.01)),
-                      "occupied_fraction": float(occ.occupied.float().mean())},
-        "lambertian": model.cfg.lambertian,
-        "metrics": metrics,
-        "recipe": recipe,
-    })
-    if model.deferred is None:
-        meta["deferred_mlp"] = None
-    else:
-        meta["deferred_mlp"] = {"inputs": 34, "hidden": [model.cfg.deferred_hidden] * model.cfg.deferred_layers,
-                                "outputs": 3, "activation": "relu, sigmoid output", "view_encoding_degree": 4,
-                                "shared": False}
-    meta.update(extra or {})
-    write_json(out / "model.json", meta)
-    with open(out / "log.jsonl", "w") as f:
-        for line in log_lines or []:
-            f.write(json.dumps(line, sort_keys=True, allow_nan=False) + "\n")
-
-
-def write_mlp(out: Path, mlp, extra: dict | None = None) -> None:
-    from safetensors.torch import save_file
-
-    save_file({k: v.detach().cpu().contiguous() for k, v in mlp.state_dict().items()},
-              str(Path(out) / "deferred_mlp.safetensors"), metadata={"format": MLP_FORMAT})
-    hidden = [layer.out_features for layer in mlp.layers[:-1]]
-    write_json(Path(out) / "deferred_mlp.json", {
-        "format": MLP_FORMAT, "inputs": 34, "hidden": hidden, "outputs": 3,
-        "activation": "relu, sigmoid output; rgb = rgb_diffuse + mlp(rgb_diffuse, features, encode(dir))",
-        "layout": "MERF scene_params.json: {i}_weights [in][out] (y = x W + b), {i}_bias",
-        **mlp.export_weights(), **(extra or {})})
-
-
-# ------------------------------------------------------------------------------------ checkpoints
-
-
-class StateIO:
-    """Checkpoint helper: named parameters + Adam state + extra tensors + JSON meta + log lines."""
-
-    @staticmethod
-    def save(ckpt: Checkpointer, step: int, params: dict[str, torch.Tensor], opts: list, extra: dict,
-             meta: dict, log_lines: list[dict], prefix: str) -> None:
-        from safetensors.torch import save_file
-
-        t = {f"param.{n}": p.detach().cpu().contiguous() for n, p in params.items()}
-        name_of = {id(p): n for n, p in params.items()}
-        for oi, opt in enumerate(opts):
-            for group in opt.param_groups:
-                for p in group["params"]:
-                    st = opt.state.get(p, {})
-                    for k in ("exp_avg", "exp_avg_sq", "step"):
-                        if k in st:
-                            v = st[k] if torch.is_tensor(st[k]) else torch.tensor(float(st[k]))
-                            t[f"optim{oi}.{name_of[id(p)]}.{k}"] = v.detach().cpu().contiguous().clone()
-        t.update({f"extra.{k}": v.detach().cpu().contiguous() for k, v in extra.items()})
-        with tempfile.TemporaryDirectory(prefix=prefix) as tmp:
-            save_file(t, str(Path(tmp) / "state.safetensors"), metadata={"meta": json.dumps(meta, sort_keys=True)})
-            with open(Path(tmp) / "log.jsonl", "w") as f:
-                for line in log_lines:
-                    f.write(json.dumps(line, sort_keys=True, allow_nan=False) + "\n")
-            ckpt.save(step, Path(tmp))
-
-    @staticmethod
-    def load(folder: Path, params: dict[str, torch.Tensor], opts: list, fmt: str, digest: str) -> tuple[dict, dict, list]:
-        from safetensors import SafetensorError, safe_open
-
-        path = Path(folder) / "state.safetensors"
-        if not path.is_file():
-            raise BadInput(f"{path}: checkpoint file missing")
-        try:
-            with safe_open(str(path), framework="pt") as f:
-                meta = json.loads((f.metadata() or {}).get("meta", "{}"))
-                t = {k: f.get_tensor(k) for k in f.keys()}
-        except (SafetensorError, OSError, ValueError, RuntimeError, json.JSONDecodeError) as e:
-            raise BadInput(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from None
-        if meta.get("format") != fmt:
-            raise BadInput(f"{path}: checkpoint format {meta.get('format')!r}, expected {fmt!r}")
-        if meta.get("recipe_sha256") != digest:
-            raise BadInput(f"{path}: checkpoint was written for another recipe or inputs "
-                           f"({str(meta.get('recipe_sha256'))[:12]}, expected {digest[:12]})")
-        try:
-            with torch.no_grad():
-                for n, p in params.items():
-                    v = t[f"param.{n}"]
-                    if tuple(v.shape) != tuple(p.shape):
-                        raise BadInput(f"{path}: tensor {n} has shape {tuple(v.shape)}, expected {tuple(p.shape)}")
-                    p.copy_(v.to(p.device, p.dtype))
-            name_of = {id(p): n for n, p in params.items()}
-            for oi, opt in enumerate(opts):
-                for group in opt.param_groups:
-                    for p in group["params"]:
-                        keys = [f"optim{oi}.{name_of[id(p)]}.{k}" for k in ("exp_avg", "exp_avg_sq", "step")]
-                        if all(k in t for k in keys):
-                            opt.state[p] = {"step": t[keys[2]].clone(), "exp_avg": t[keys[0]].to(p.device).clone(),
-                                            "exp_avg_sq": t[keys[1]].to(p.device).clone()}
-        except KeyError as e:
-            raise BadInput(f"{path}: damaged checkpoint (missing {e})") from None
-        extra = {k[len("extra."):]: v for k, v in t.items() if k.startswith("extra.")}
-        lines = []
-        log_path = Path(folder) / "log.jsonl"
-        if log_path.is_file():
-            for i, line in enumerate(log_path.read_text().splitlines()):
-                if line.strip():
-                    try:
-                        lines.append(json.loads(line))
-                    except json.JSONDecodeError:
-                        raise BadInput(f"{log_path}:{i + 1}: not a JSON line") from None
-        return meta, extra, lines
-
-
-class Log:
-    """log.jsonl writer: every line gets ``step`` and ``wall_s``; lines are also kept for checkpoints."""
-
-    def __init__(self, path: Path, lines: list[dict] | None = None, echo=None):
-        self.lines = list(lines or [])
-        self.f = open(path, "w")
-        for line in self.lines:
-            self.f.write(json.dumps(line, sort_keys=True, allow_nan=False) + "\n")
-        self.f.flush()
-        self.echo = echo
-
-    def write(self, obj: dict) -> None:
-        obj = {k: v for k, v in obj.items()}
-        self.lines.append(obj)
-        self.f.write(json.dumps(obj, sort_keys=True, allow_nan=False) + "\n")
-        self.f.flush()
-        if self.echo is not None:
-            self.echo(json.dumps(obj, sort_keys=True))
-
-    def close(self) -> None:
-        self.f.close()
+# ------------------------------------------------------------------------------------ the inputs
+
+
+def _require_seams(partition: Path) -> None:
+    """BadInput unless some level of the partition holds two blocks: without a seam there is nothing
+    to refine."""
+    path = Path(partition) / "partition.json"
+    per_level = Counter(int(b["level"]) for b in read_json(path, "partition.json").get("blocks", []))
+    if max(per_level.values(), default=0) <= 1:
+        raise BadInput(f"{path}: refine is not needed (no level has two blocks: no seams to refine); "
+                       "the planner leaves this stage out")
 
 
 # ---------------------------------------------------------------------------------------- the stage
@@ -621,7 +175,7 @@ class Refiner:
         self.src_meta = {}
         for b in part.blocks:
             folder = submodel_folder(inputs[f"model:{b.id}"], b.id)
-            self.models[b.id] = load_model(folder, b, f"model:{b.id}", device)
+            self.models[b.id] = load_block_model(folder, b, f"model:{b.id}", device)
             self.src_meta[b.id] = read_json(folder / "model.json", "model.json")
         self.levels = sorted({b.level for b in part.blocks})
         self.cuts = {l: [placed(b, self.models[b.id]) for b in part.level_blocks(l)] for l in self.levels}
@@ -650,18 +204,19 @@ class Refiner:
         self.field_params = {f"{bid}.{n}": p for bid, m in self.models.items() for n, p in m.field.named_parameters()}
         self.mlp_params = {} if self.mlp is None else {f"mlp.{n}": p for n, p in self.mlp.named_parameters()}
         # data
-        self.near = near_bounds(self.scene, part)
+        self.near = NearBounds(self.scene)
         train = [k for k, c in enumerate(self.scene.cameras) if c.split == "train"]
+        block_masks = {b.id: BlockMasks(inputs["partition"], b.id) for b in lv0}
         masks = {}
         for k in train:
             m = None
             for b in lv0:
                 if k in b.cameras:
-                    mk = block_mask(part, b.id, k)
+                    mk = block_masks[b.id].get(k, self.scene.cameras[k])
                     m = mk if m is None else (m | mk)
             if m is not None:
                 masks[k] = m
-        self.rays = load_rays(self.scene, part, train, masks, self.near)
+        self.rays = load_rays(self.scene, train, masks, self.near)
         if len(self.rays) == 0:
             raise BadInput(f"{Path(inputs['partition']) / 'masks'}: no training pixel in any level-0 block")
         evals = [k for k, c in enumerate(self.scene.cameras) if c.split == "eval"]
@@ -803,6 +358,10 @@ class Refiner:
             raise FloatingPointError(f"refine: loss is {lv} at step {step}")
         return lv
 
+    def all_params(self) -> dict[str, torch.Tensor]:
+        """What a checkpoint holds: the fields' parameters, then the shared MLP's."""
+        return {**self.field_params, **self.mlp_params}
+
     def set_trainable(self, on: bool) -> None:
         for p in self.field_params.values():
             p.requires_grad_(on)
@@ -818,25 +377,12 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     log = log or (lambda s: print(s, file=sys.stderr, flush=True))
     threads, device = configure()
     t_start = time.perf_counter()
-    ok, why = needs_refine(Path(inputs["partition"]))
-    if not ok:
-        raise BadInput(f"{Path(inputs['partition']) / 'partition.json'}: refine is not needed ({why}); "
-                       "the planner leaves this stage out")
+    _require_seams(Path(inputs["partition"]))
     R = Refiner(recipe, inputs, device, log)
-    r = recipe
-    digest = inputs_digest(r, {k: submodel_folder(v, k[len("model:"):]) for k, v in inputs.items()
-                               if k.startswith("model:")})
-    all_params = {**R.field_params, **R.mlp_params}
+    digest = inputs_digest(recipe, {k: submodel_folder(v, k[len("model:"):]) for k, v in inputs.items()
+                                    if k.startswith("model:")})
     opt = R.make_opt()
-    lines: list[dict] = []
-    resumed = None
-    results: dict[str, dict] = {}
-    if ckpt is not None and ckpt.latest() is not None:
-        meta, extra, lines = StateIO.load(Path(ckpt.latest()), all_params, [opt], CKPT_FORMAT, digest)
-        R.step, R.phase, R.wall = int(meta["step"]), int(meta["phase"]), float(meta["wall_s"])
-        results = meta.get("results", {})
-        R.gen.set_state(extra["rng"])
-        resumed = R.step
+    resumed, results, lines = resume(R, ckpt, opt, digest)
     setup_s = time.perf_counter() - t_start
     t_last = time.perf_counter()
 
@@ -847,7 +393,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
         t_last = now
         return R.wall
 
-    L = Log(out / "log.jsonl", lines)
+    L = Log(lines).open(out / "log.jsonl")
 
     def logw(obj: dict) -> None:
         L.write({"phase": R.phase, "step": R.step, "wall_s": round(tick(), 3), **obj})
@@ -859,16 +405,51 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
               "eval_views": len(R.views0), "threads": threads, "device": str(device), "setup_s": round(setup_s, 3),
               "mlp_init": getattr(R, "mlp_source", None), "lod_views": {str(k): v for k, v in R.lod_info.items()}})
     if "before" not in results:
-        results["before"] = R.evaluate("before", before=True)
-        logw({"event": "eval", **results["before"]})
-        log(f"refine before: {json.dumps(results['before'], sort_keys=True)}")
+        record(R, results, "before", "before", logw, log, before=True)
     if R.phase == 0:
         R.set_trainable(False)
         R.phase1(logw)
         R.phase = 1
-        results["mlp_only"] = R.evaluate("mlp_only")
-        logw({"event": "eval", **results["mlp_only"]})
-        log(f"refine after phase 1: {json.dumps(results['mlp_only'], sort_keys=True)}")
+        record(R, results, "mlp_only", "after phase 1", logw, log)
+    loss, t_train = joint_phase(R, opt, ckpt, digest, results, L, logw, tick)
+    R.set_trainable(False)
+    record(R, results, "after", "after", logw, log, loss=loss, train_s=round(t_train, 3))
+    write_model_set(out, R, results)
+    L.close()
+    b0, a0 = results["before"], results["after"]
+    return {"wall_s": round(R.wall, 3), "steps": R.step, "mlp_steps": recipe.mlp_steps, "blocks": len(R.models),
+            "levels": len(R.levels), "threads": threads, "device": str(device), "train_rays": len(R.rays),
+            "before": b0, "mlp_only": results.get("mlp_only"), "after": a0,
+            "psnr_before": b0["l0_psnr"], "psnr_after": a0["l0_psnr"],
+            "seam_psnr_before": b0.get("l0_seam_psnr"), "seam_psnr_after": a0.get("l0_seam_psnr")}
+
+
+def resume(R: Refiner, ckpt: Checkpointer | None, opt, digest: str) -> tuple[int | None, dict, list[dict]]:
+    """(step resumed from, results so far, log lines so far) from ``ckpt``'s newest checkpoint, its
+    state restored into ``R`` and ``opt``; (None, {}, []) without one."""
+    if ckpt is None or ckpt.latest() is None:
+        return None, {}, []
+    meta, extra, lines = load_checkpoint(Path(ckpt.latest()), R.all_params(), [opt], CKPT_FORMAT, digest)
+    R.step, R.phase, R.wall = int(meta["step"]), int(meta["phase"]), float(meta["wall_s"])
+    results = meta.get("results", {})
+    R.gen.set_state(extra["rng"])
+    return R.step, results, lines
+
+
+def record(R: Refiner, results: dict, tag: str, what: str, logw, log, before: bool = False, **line) -> None:
+    """Evaluate (:meth:`Refiner.evaluate`) into ``results[tag]``, with an ``eval`` line (``line``'s
+    keys added) in log.jsonl and a line for a person."""
+    results[tag] = R.evaluate(tag, before=before)
+    logw({"event": "eval", **line, **results[tag]})
+    log(f"refine {what}: {json.dumps(results[tag], sort_keys=True)}")
+
+
+def joint_phase(R: Refiner, opt, ckpt: Checkpointer | None, digest: str, results: dict, L: Log, logw,
+                tick) -> tuple[float | None, float]:
+    """Phase 2 up to ``recipe.steps``, evaluating every ``eval_every`` and saving a checkpoint (with
+    ``L``'s lines) every ``ckpt_every`` steps: (mean loss since the last evaluation, None if no step
+    ran; training seconds)."""
+    r = R.recipe
     R.phase = 2
     R.set_trainable(True)
     loss_acc, loss_n = 0.0, 0
@@ -887,64 +468,52 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
             loss_acc, loss_n = 0.0, 0
         if ckpt is not None and r.ckpt_every and s % r.ckpt_every == 0 and s < r.steps:
             tick()
-            StateIO.save(ckpt, s, all_params, [opt], {"rng": R.gen.get_state()},
-                         {"format": CKPT_FORMAT, "recipe_sha256": digest, "step": s, "phase": R.phase,
-                          "wall_s": R.wall, "results": results}, L.lines, "refine_ckpt_")
-    R.set_trainable(False)
-    results["after"] = R.evaluate("after")
-    logw({"event": "eval", "loss": loss_acc / max(1, loss_n) if loss_n else None,
-          "train_s": round(t_train, 3), **results["after"]})
-    log(f"refine after: {json.dumps(results['after'], sort_keys=True)}")
-    # the model set
+            save_checkpoint(ckpt, s, R.all_params(), [opt], {"rng": R.gen.get_state()},
+                            {"format": CKPT_FORMAT, "recipe_sha256": digest, "step": s, "phase": R.phase,
+                             "wall_s": R.wall, "results": results}, L.lines, "refine_ckpt_")
+    return (loss_acc / max(1, loss_n) if loss_n else None), t_train
+
+
+def write_model_set(out: Path, R: Refiner, results: dict) -> None:
+    """The output (see the module doc): ``blocks/<id>/`` submodel folders whose deferred MLP is the
+    shared one, ``deferred_mlp.safetensors`` / ``.json`` and ``modelset.json``."""
     blocks_dir = out / "blocks"
     blocks_dir.mkdir(exist_ok=True)
-    mlp_meta = None
+    shared = None
     if R.mlp is not None:
         write_mlp(out, R.mlp, {"stage": STAGE, "blocks": sorted(R.models)})
-        mlp_meta = {"inputs": 34, "hidden": [R.mlp.layers[i].out_features for i in range(len(R.mlp.layers) - 1)],
-                    "outputs": 3, "activation": "relu, sigmoid output", "view_encoding_degree": 4, "shared": True,
-                    "source": "refine: the model set's deferred_mlp.json"}
+        shared = {"inputs": 34, "hidden": [R.mlp.layers[i].out_features for i in range(len(R.mlp.layers) - 1)],
+                  "outputs": 3, "activation": "relu, sigmoid output", "view_encoding_degree": 4, "shared": True,
+                  "source": "refine: the model set's deferred_mlp.json"}
     for b in R.part.blocks:
         m = R.models[b.id]
         if R.mlp is not None:
             m.deferred.load_state_dict(R.mlp.state_dict())
         src = R.src_meta[b.id]
         line = {"event": "refined", "block": b.id, "wall_s": round(R.wall, 3), "step": R.step}
-        write_submodel_folder(blocks_dir / b.id, m, b, stage=STAGE, stage_version=VERSION,
-                              metrics={"refine": results["after"], "before": src.get("metrics")},
-                              recipe=to_dict(r), base=src,
-                              extra={"deferred_mlp": mlp_meta if mlp_meta else None,
-                                     "refined_from": {"stage": src.get("stage"), "metrics": src.get("metrics")}},
-                              log_lines=[line])
+        write_submodel(blocks_dir / b.id, m, b, stage=STAGE, stage_version=VERSION,
+                       metrics={"refine": results["after"], "before": src.get("metrics")},
+                       recipe=to_dict(R.recipe), base=src,
+                       extra={**partition_keys(b), "deferred_mlp": shared,
+                              "refined_from": {"stage": src.get("stage"), "metrics": src.get("metrics")}},
+                       log_lines=[line])
     write_json(out / "modelset.json", {"format": MODEL_SET_FORMAT, "blocks": sorted(R.models),
                                        "levels": R.levels, "shared_mlp": R.mlp is not None,
-                                       "recipe": to_dict(r)})
-    L.close()
-    b0, a0 = results["before"], results["after"]
-    metrics = {"wall_s": round(R.wall, 3), "steps": R.step, "mlp_steps": r.mlp_steps, "blocks": len(R.models),
-               "levels": len(R.levels), "threads": threads, "device": str(device), "train_rays": len(R.rays),
-               "before": b0, "mlp_only": results.get("mlp_only"), "after": a0,
-               "psnr_before": b0["l0_psnr"], "psnr_after": a0["l0_psnr"],
-               "seam_psnr_before": b0.get("l0_seam_psnr"), "seam_psnr_after": a0.get("l0_seam_psnr")}
-    return metrics
+                                       "recipe": to_dict(R.recipe)})
+
+
+def write_mlp(out: Path, mlp, extra: dict | None = None) -> None:
+    save_tensors(Path(out) / "deferred_mlp.safetensors",
+                 {k: v.detach().cpu().contiguous() for k, v in mlp.state_dict().items()}, {"format": MLP_FORMAT})
+    hidden = [layer.out_features for layer in mlp.layers[:-1]]
+    write_json(Path(out) / "deferred_mlp.json", {
+        "format": MLP_FORMAT, "inputs": 34, "hidden": hidden, "outputs": 3,
+        "activation": "relu, sigmoid output; rgb = rgb_diffuse + mlp(rgb_diffuse, features, encode(dir))",
+        "layout": "MERF scene_params.json: {i}_weights [in][out] (y = x W + b), {i}_bias",
+        **mlp.export_weights(), **(extra or {})})
 
 
 # ---------------------------------------------------------------------------------------------- CLI
-
-
-def parse_models(items: list[str], flag: str, folder: Path | None = None) -> dict[str, Path]:
-    """``ID=FOLDER`` arguments, plus every ``<id>/`` submodel folder inside ``folder``."""
-    out = {}
-    for it in items:
-        if "=" not in it:
-            raise BadInput(f"{flag} {it!r}: expected ID=FOLDER")
-        k, v = it.split("=", 1)
-        out[k] = Path(v)
-    if folder is not None:
-        for p in sorted(Path(folder).iterdir()):
-            if (p / "model.json").is_file():
-                out.setdefault(p.name, p)
-    return out
 
 
 def main(argv: list[str] | None = None) -> int:

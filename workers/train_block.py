@@ -1,4 +1,4 @@
-"""Stage ``train_block``: one block's MERF submodel, trained on the block's rays (DESIGN §2, §5).
+"""Stage ``train_block``: one block's MERF submodel, trained on the block's rays (docs/design.md §7.1, §6).
 
 Inputs: ``scene`` (workers.ingest) and ``partition`` (workers.partition) folders, the block id in
 ``recipe.block`` (or the ``block_id`` argument of :func:`run`). Output, the submodel folder:
@@ -31,28 +31,28 @@ Evaluation every ``eval_every`` steps on the block's own pixels of the held-out 
 partition's masks of the block's eval cameras): PSNR, SSIM, LPIPS (AlexNet, ``citymath.metrics``),
 each line with step, wall time and process CPU time.
 
-Checkpoints (``ckpt.save`` every ``ckpt_every`` steps; one ``state.safetensors`` with parameters,
-Adam state, occupancy grid, RNG state, step, wall time, and the log so far) make a resumed run
-continue exactly: with one thread on the CPU the resumed parameters are bit-identical to an
-uninterrupted run's. A checkpoint that does not match the recipe or is damaged is refused with a
+Checkpoints (``ckpt.save`` every ``ckpt_every`` steps; one ``state.safetensors`` with the model's
+state dict, Adam state, occupancy grid, RNG states, step, wall time, and the log so far) make a
+resumed run continue exactly: with one thread on the CPU the resumed parameters are bit-identical to
+an uninterrupted run's. A checkpoint that does not match the recipe or is damaged is refused with a
 ``BadInput`` naming the file.
 
 Threads: the environment decides (``OMP_NUM_THREADS``, set by Ray from ``num_cpus``; else all the
 CPUs this process may use); CUDA is used when present. Resources never enter the recipe.
 
-Python API for later stages: :func:`load_submodel` -> ``citymath.field.SubModel``.
+What the training stages share lives in ``workers.submodel`` (the submodel folder, checkpoint
+files, the log, the set-up) and ``workers.rays`` (masks, near bounds, sparse-depth targets); later
+stages load this stage's folder with ``workers.submodel.load_submodel``.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import math
 import os
 import sys
-import tempfile
 import time
 import zlib
 from dataclasses import dataclass
@@ -63,11 +63,13 @@ import numpy as np
 import torch
 
 from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
-                            describe, doc, empty_output, load_recipe, need, parse, read_json, to_dict, write_json)
+                            describe, doc, empty_output, load_recipe, need, to_dict)
+from workers.rays import BlockMasks, masked_rays, sparse_depth_targets, to_local
+from workers.submodel import (Log, adam_tensors, configure, level_schedule, lr_schedule, read_log, read_state,
+                              recipe_digest, restore_adam, save_state, write_submodel)
 
 STAGE = "train_block"
-VERSION = 1
-MODEL_FORMAT = "cityweb.submodel/1"
+VERSION = 2
 CKPT_FORMAT = "cityweb.train_block.ckpt/1"
 
 
@@ -82,7 +84,7 @@ class Recipe:
     with an occupancy grid (seeded from the sparse points), so there is no interlevel term."""
 
     block: str = doc("block id to train (filled in per task by the orchestrator)", "")
-    # representation (DESIGN §5; paper scale in configs/campus.yaml)
+    # representation (docs/design.md §6.1; paper scale in configs/campus.yaml)
     grid_resolution: int = doc("S: resolution of the baked sparse 3D grid over contracted [-2, 2]^3; "
                                "also the finest level of its hash encoding", 128)
     triplane_resolution: int = doc("T: resolution of the three baked planes (0: no planes); also the "
@@ -110,7 +112,8 @@ class Recipe:
     occupancy_decay: float = doc("decay of the occupancy density estimate per update", 0.9)
     occupancy_probe: int = doc("prior cells probed per update (the field's density at a random point in "
                                "each), so that cells the field fills come back", 32768)
-    prior_until: float = doc("fraction of the steps during which every prior cell stays occupied", 0.3)
+    prior_until: float = doc("fraction of the steps during which every prior cell stays occupied (a cell "
+                             "dropped later comes back only through the probes)", 0.6)
     prior_margin: float = doc("margin above the points' height field and below the ground, in "
                               "occupancy cells of the core cube", 2.0)
     prior_radius: float = doc("horizontal radius of the height field's max filter, in occupancy cells "
@@ -129,7 +132,8 @@ class Recipe:
     charbonnier_eps: float = doc("Charbonnier epsilon of the RGB loss", 5e-3)
     distortion_weight: float = doc("weight of the distortion loss", 0.01)
     sparsity_weight: float = doc("weight of the sparsity loss on random points of occupied cells (the opacity "
-                                 "of one core-cube step there)", 0.1)
+                                 "of one core-cube step there); City-on-Web's 0.1 erodes surfaces that few "
+                                 "training rays see into holes (docs/design-notes.md)", 0.02)
     sparsity_points: int = doc("random points per step for the sparsity loss", 4096)
     accumulation_weight: float = doc("weight of the accumulation (opacity) entropy loss", 0.05)
     depth_weight: float = doc("weight of the sparse-point depth loss", 0.1)
@@ -175,10 +179,6 @@ class Recipe:
     @property
     def step_size(self) -> float:
         return 4.0 / self.samples
-
-
-def recipe_digest(recipe: Recipe) -> str:
-    return hashlib.sha256(json.dumps(to_dict(recipe), sort_keys=True).encode()).hexdigest()
 
 
 # ------------------------------------------------------------------------------------------ the data
@@ -240,76 +240,11 @@ def find_block(partition_dir: Path, block_id: str):
     raise BadInput(f"{Path(partition_dir) / 'partition.json'}: block {block_id!r} not found (blocks: {known})")
 
 
-def to_local(x: np.ndarray, center: np.ndarray, scale: float) -> np.ndarray:
-    """World (float64) -> block-local float64: subtract in float64 first, then scale."""
-    return (np.asarray(x, dtype=np.float64) - center) * scale
-
-
-def load_masks(partition_dir: Path, block_id: str) -> dict[str, np.ndarray]:
-    path = Path(partition_dir) / "masks" / f"{block_id}.npz"
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except FileNotFoundError:
-        raise BadInput(f"{path}: mask file of block {block_id!r} not found") from None
-    except (OSError, ValueError, zlib.error) as e:
-        raise BadInput(f"{path}: cannot read the block's pixel masks ({e})") from None
-
-
-def _unpack_mask(packed: np.ndarray, h: int, w: int, where: str) -> np.ndarray:
-    bits = np.unpackbits(np.asarray(packed, dtype=np.uint8))
-    if bits.size < h * w:
-        raise BadInput(f"{where}: mask has {bits.size} bits, expected {h * w} ({w}x{h} pixels)")
-    return bits[: h * w].astype(bool).reshape(h, w)
-
-
-def sparse_depth_targets(points_local: np.ndarray, cam, center: np.ndarray, scale: float,
-                         heights: "HeightField | None" = None, rel_tol: float = 0.03, window: int = 2,
-                         clearance: float = 0.0) -> tuple[np.ndarray, float]:
-    """Per-pixel ray distance (block-local units) to the visible sparse point in that pixel (NaN where
-    none), and the camera's near bound (0.8 x the distance of its nearest visible point; 0 if none).
-
-    Visibility, two tests: a z-buffer (a point survives if its depth is within ``rel_tol`` of the
-    nearest point projected within ``window`` pixels) and, for a 2.5D city, the height field of the
-    points: the segment from the camera to the point (up to 3 % before it) must stay above the height
-    field less ``clearance``, else a building is in the way."""
-    h, w = cam.height, cam.width
-    out = np.full(h * w, np.nan, dtype=np.float64)
-    if len(points_local) == 0:
-        return out.reshape(h, w), 0.0
-    c_local = to_local(cam.center, center, scale)
-    R = np.asarray(cam.c2w, dtype=np.float64)[:, :3]
-    rel = points_local - c_local
-    xc = rel @ R  # camera coordinates (OpenCV)
-    z = xc[:, 2]
-    ok = z > 1e-9
-    u = cam.fx * xc[:, 0] / np.where(ok, z, 1) + cam.cx
-    v = cam.fy * xc[:, 1] / np.where(ok, z, 1) + cam.cy
-    ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    if not ok.any():
-        return out.reshape(h, w), 0.0
-    sel = np.nonzero(ok)[0]
-    ui, vi, zi = np.floor(u[sel]).astype(int), np.floor(v[sel]).astype(int), z[sel]
-    dist = np.linalg.norm(rel[sel], axis=1)
-    zbuf = np.full((h, w), np.inf)
-    np.minimum.at(zbuf, (vi, ui), zi)
-    pad = np.pad(zbuf, window, constant_values=np.inf)
-    zmin = np.full((h, w), np.inf)
-    for dy in range(2 * window + 1):
-        for dx in range(2 * window + 1):
-            zmin = np.minimum(zmin, pad[dy:dy + h, dx:dx + w])
-    vis = zi <= zmin[vi, ui] * (1 + rel_tol)
-    if heights is not None and vis.any():
-        f = np.linspace(0.0, 0.97, 48)[None, :, None]
-        p = c_local[None, None, :] + f * rel[sel][:, None, :]  # (n, 48, 3)
-        hz = heights.lookup(torch.from_numpy(p[..., :2])).numpy()
-        vis &= ~(p[..., 2] < hz - clearance).any(1)
-    if not vis.any():
-        return out.reshape(h, w), 0.0
-    order = np.argsort(-zi[vis])  # far first, so nearer points overwrite
-    flat = (vi[vis] * w + ui[vis])[order]
-    out[flat] = dist[vis][order]
-    return out.reshape(h, w), 0.8 * float(dist[vis].min())
+def _camera(cams: list, ci: int, partition_dir: Path, block_id: str):
+    if not 0 <= ci < len(cams):
+        raise BadInput(f"{Path(partition_dir) / 'partition.json'}: block {block_id!r} names camera {ci}, "
+                       f"the scene has {len(cams)}")
+    return cams[ci]
 
 
 def load_block(scene_dir: Path, partition_dir: Path, block_id: str, recipe: Recipe, log=print):
@@ -319,38 +254,27 @@ def load_block(scene_dir: Path, partition_dir: Path, block_id: str, recipe: Reci
 
     scene = Scene.load(scene_dir)
     part, block, info = find_block(partition_dir, block_id)
-    masks = load_masks(partition_dir, block_id)
+    masks = BlockMasks(partition_dir, block_id)
     pts_local = to_local(scene.points, info.center, info.scale) if len(scene.points) else np.zeros((0, 3))
     ground_local = (float(scene.ground_z) - info.center[2]) * info.scale
     core_cell = 4.0 / recipe.occupancy_resolution
     heights = HeightField(pts_local, ground_local, 2 * core_cell)
     cams = scene.cameras
     o_all, d_all, c_all, dep_all, tmin_all = [], [], [], [], []
-    mask_file = Path(partition_dir) / "masks" / f"{block_id}.npz"
     for ci in info.cameras:
-        if not 0 <= ci < len(cams):
-            raise BadInput(f"{Path(partition_dir) / 'partition.json'}: block {block_id!r} names camera {ci}, "
-                           f"the scene has {len(cams)}")
-        cam = cams[ci]
-        key = f"cam_{ci}"
-        if key not in masks:
-            raise BadInput(f"{mask_file}: no mask {key!r} for camera {cam.name}")
-        m = _unpack_mask(masks[key], cam.height, cam.width, f"{mask_file}:{key}")
+        cam = _camera(cams, ci, partition_dir, block_id)
+        m = masks.get(ci, cam)
         if not m.any():
             continue
-        img = cam.load_image()
-        if img.shape[:2] != (cam.height, cam.width):
-            raise BadInput(f"{cam.image_path()}: image is {img.shape[1]}x{img.shape[0]}, expected "
-                           f"{cam.width}x{cam.height}")
-        o, d = cam.rays()
-        o_all.append(to_local(o[m], info.center, info.scale))
-        d_all.append(d[m])
-        c_all.append(img[m])
+        o, d, rgb = masked_rays(cam, m)
+        o_all.append(to_local(o, info.center, info.scale))
+        d_all.append(d)
+        c_all.append(rgb)
         dep, near = sparse_depth_targets(pts_local, cam, info.center, info.scale, heights, clearance=core_cell)
         dep_all.append(dep[m])
         tmin_all.append(np.full(int(m.sum()), near))
     if not o_all:
-        raise BadInput(f"{mask_file}: block {block_id!r} has no training pixels")
+        raise BadInput(f"{masks.path}: block {block_id!r} has no training pixels")
     o = torch.from_numpy(np.concatenate(o_all)).float()
     d = torch.from_numpy(np.concatenate(d_all)).float()
     d = d / d.norm(dim=-1, keepdim=True)
@@ -367,10 +291,8 @@ def load_block(scene_dir: Path, partition_dir: Path, block_id: str, recipe: Reci
 
     evals = []
     for ci in info.eval_cameras:
-        if not 0 <= ci < len(cams) or f"cam_{ci}" not in masks:
-            raise BadInput(f"{mask_file}: no mask 'cam_{ci}' for eval camera {ci} of block {block_id!r}")
-        cam = cams[ci]
-        m = _unpack_mask(masks[f"cam_{ci}"], cam.height, cam.width, f"{mask_file}:cam_{ci}")
+        cam = _camera(cams, ci, partition_dir, block_id)
+        m = masks.get(ci, cam)
         if m.sum() < 16:
             continue
         o, d = cam.rays()
@@ -378,7 +300,6 @@ def load_block(scene_dir: Path, partition_dir: Path, block_id: str, recipe: Reci
         evals.append(EvalView(cam.name, torch.from_numpy(cam.load_image()).float(), torch.from_numpy(m),
                               torch.from_numpy(to_local(o[m], info.center, info.scale)).float(),
                               torch.from_numpy(d[m]).float(), near))
-    ground_local = (float(scene.ground_z) - info.center[2]) * info.scale
     log(f"block {block_id}: {len(rays)} training rays from {len(o_all)} views, "
         f"{int(has.sum())} with sparse depth; {len(evals)} eval views; {len(pts_local)} points")
     return info, rays, evals, pts_local, ground_local
@@ -428,7 +349,7 @@ class HeightField:
 
 def geometry_prior(occ, points_local: np.ndarray, ground_local: float, margin: float, radius: float) -> torch.Tensor:
     """Prior occupancy (R^3 bool): the slab between the ground and the points' height field (+margin),
-    the dilated points and the sky shell. ``margin`` and ``radius`` are block-local lengths."""
+    the dilated points and the sky shell (the outermost cells above the ground). ``margin`` and ``radius`` are block-local lengths."""
     from citymath.contraction import contract, uncontract
 
     r = occ.resolution
@@ -449,8 +370,8 @@ def geometry_prior(occ, points_local: np.ndarray, ground_local: float, margin: f
     zmax = pool(zc[None, None], 2, stride=1)[0, 0]
     zmin = -pool(-zc[None, None], 2, stride=1)[0, 0]
     top = pool(hc[None, None], 2, stride=1)[0, 0] + margin
-    prior = (zmax >= ground_local - margin) & (zmin <= top)
-    prior = prior.view(r, r, r)
+    above = (zmax >= ground_local - margin).view(r, r, r)
+    prior = above & (zmin <= top).view(r, r, r)
     # the dilated points and the sky shell
     occ_pts = torch.zeros(r ** 3, dtype=torch.float32)
     if len(pts):
@@ -459,31 +380,12 @@ def geometry_prior(occ, points_local: np.ndarray, ground_local: float, margin: f
     ax = torch.arange(r)
     edge = (ax < 1) | (ax >= r - 1)
     shell = edge[:, None, None] | edge[None, :, None] | edge[None, None, :]
-    return (prior | occ_pts | shell).to(dev)
+    # the shell holds the sky only: below the ground it is the far side of the earth, and a shell
+    # there let the field paint the ground onto it, far behind the block (docs/design-notes.md)
+    return (prior | occ_pts | (shell & above)).to(dev)
 
 
 # ------------------------------------------------------------------------------------ the trainer
-
-
-def _device() -> torch.device:
-    want = os.environ.get("CITYWEB_DEVICE", "")
-    if want:
-        return torch.device(want)
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
-def configure_threads() -> int:
-    """Threads from the environment: OMP_NUM_THREADS (Ray sets it from num_cpus), else the CPUs this
-    process may run on."""
-    env = os.environ.get("OMP_NUM_THREADS", "").strip()
-    try:
-        n = int(env) if env else len(os.sched_getaffinity(0))
-    except (ValueError, AttributeError):
-        n = os.cpu_count() or 1
-    n = max(1, n)
-    if torch.get_num_threads() != n:
-        torch.set_num_threads(n)
-    return n
 
 
 class Trainer:
@@ -504,10 +406,7 @@ class Trainer:
         core_cell = 2.0 / (recipe.occupancy_resolution / 2)  # occupancy cell size in the core cube
         prior = geometry_prior(self.model.occupancy, points_local, ground_local,
                                recipe.prior_margin * core_cell, recipe.prior_radius * core_cell)
-        self.model.occupancy.seed = prior
-        self.model.occupancy.limit = prior
-        self.model.occupancy.use_seed = True
-        self.model.occupancy._refresh()
+        self.model.occupancy.set_prior(prior, prior)
         self.prior = prior
         self.rays = Rays(*(getattr(rays, f.name).to(device) for f in dataclasses.fields(Rays)))
         self.evals = evals
@@ -517,7 +416,7 @@ class Trainer:
         self.step = 0
         self.wall = 0.0
         self.cpu = 0.0
-        self.log_lines: list[dict] = []
+        self.events = Log()
         self.lpips_model = None
         self.lpips_note = None
         self.loss_acc = 0.0
@@ -527,17 +426,11 @@ class Trainer:
     # -- schedules (functions of the step only, so a resumed run follows them exactly)
     def lr_at(self, step: int) -> float:
         r = self.recipe
-        frac = min(1.0, step / max(1, r.steps))
-        lr = r.lr * (r.lr_final / r.lr) ** frac
-        if r.lr_warmup > 0 and step < r.lr_warmup:
-            lr *= 0.1 + 0.9 * step / r.lr_warmup
-        return lr
+        return lr_schedule(step, r.steps, r.lr, r.lr_final, r.lr_warmup)
 
     def level_fraction(self, step: int) -> float:
         r = self.recipe
-        if r.coarse_to_fine <= 0:
-            return 1.0
-        return min(1.0, 0.25 + 0.75 * step / (r.coarse_to_fine * r.steps))
+        return level_schedule(step, r.steps, r.coarse_to_fine)
 
     # -- one step
     def train_step(self) -> float:
@@ -548,8 +441,7 @@ class Trainer:
         step = self.step + 1
         occ = m.occupancy
         if occ.use_seed and step > r.prior_until * r.steps:
-            occ.use_seed = False
-            occ._refresh()
+            occ.stop_seed()
         m.field.set_level_fraction(self.level_fraction(step))
         for g in self.opt.param_groups:
             g["lr"] = self.lr_at(step)
@@ -591,7 +483,7 @@ class Trainer:
                 with torch.no_grad():
                     pp = self.probe_points(r.occupancy_probe)
                     occ.update(pp, m.field.density(pp), 1.0, refresh=False)
-            occ._refresh()
+            occ.refresh()
         self.step = step
         self.stats["rays"] += n
         self.stats["samples"] += len(smp)
@@ -618,7 +510,7 @@ class Trainer:
     # -- evaluation
     @torch.no_grad()
     def evaluate(self) -> dict:
-        from citymath.metrics import load_lpips, masked_crop, psnr, ssim
+        from citymath.metrics import load_lpips, masked_crop, mse_to_psnr, psnr, ssim
 
         r = self.recipe
         m = self.model
@@ -646,33 +538,17 @@ class Trainer:
             ss.append(ssim(crop_p, crop_g, crop_m))
             if self.lpips_model is not None and min(crop_m.shape) >= 32:
                 ls.append(float(self.lpips_model(crop_p, crop_g, crop_m)))
-        return {"psnr": float(np.mean(ps)), "psnr_pooled": -10 * math.log10(max(se / max(npx, 1), 1e-12)),
+        return {"psnr": float(np.mean(ps)), "psnr_pooled": mse_to_psnr(se / max(npx, 1)),
                 "ssim": float(np.mean(ss)), "lpips": float(np.mean(ls)) if ls else None,
                 "eval_views": len(views), "eval_pixels": npx // 3}
 
     def event(self, obj: dict) -> None:
-        obj = {"step": self.step, "wall_s": round(self.wall, 3), "cpu_s": round(self.cpu, 3), **obj}
-        self.log_lines.append(obj)
-        if self.log_file is not None:
-            self.log_file.write(json.dumps(obj, sort_keys=True, allow_nan=False) + "\n")
-            self.log_file.flush()
-
-    log_file = None
+        self.events.write({"step": self.step, "wall_s": round(self.wall, 3), "cpu_s": round(self.cpu, 3), **obj})
 
     # -- checkpoints
     def state_tensors(self) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
-        t: dict[str, torch.Tensor] = {}
-        for k, v in self.model.state_dict().items():
-            t[f"model.{k}"] = v.detach().cpu().contiguous()
-        name_of = {id(p): n for n, p in self.model.named_parameters()}
-        for p in self.params:
-            st = self.opt.state.get(p, {})
-            n = name_of[id(p)]
-            for k in ("exp_avg", "exp_avg_sq", "step"):
-                if k in st:
-                    v = st[k]
-                    v = v if torch.is_tensor(v) else torch.tensor(float(v))
-                    t[f"optim.{n}.{k}"] = v.detach().cpu().reshape(v.shape).contiguous().clone()
+        t = {f"model.{k}": v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()}
+        t.update(adam_tensors(self.opt, {id(p): n for n, p in self.model.named_parameters()}, "optim."))
         for k, v in self.model.occupancy.state_dict().items():
             t[f"occupancy.{k}"] = v.cpu().contiguous()
         t["rng.torch"] = self.gen.get_state().contiguous()
@@ -683,30 +559,11 @@ class Trainer:
         return t, meta
 
     def save_checkpoint(self, ckpt: Checkpointer) -> None:
-        from safetensors.torch import save_file
-
-        with tempfile.TemporaryDirectory(prefix="train_block_ckpt_") as tmp:
-            t, meta = self.state_tensors()
-            save_file(t, str(Path(tmp) / "state.safetensors"), metadata=meta)
-            with open(Path(tmp) / "log.jsonl", "w") as f:
-                for line in self.log_lines:
-                    f.write(json.dumps(line, sort_keys=True, allow_nan=False) + "\n")
-            ckpt.save(self.step, Path(tmp))
+        t, meta = self.state_tensors()
+        save_state(ckpt, self.step, t, meta, self.events.lines, "train_block_ckpt_")
 
     def load_checkpoint(self, folder: Path) -> None:
-        from safetensors import SafetensorError, safe_open
-
-        path = Path(folder) / "state.safetensors"
-        if not path.is_file():
-            raise BadInput(f"{path}: checkpoint file missing")
-        try:
-            with safe_open(str(path), framework="pt") as f:
-                meta = f.metadata() or {}
-                tensors = {k: f.get_tensor(k) for k in f.keys()}
-        except (SafetensorError, OSError, ValueError, RuntimeError) as e:
-            raise BadInput(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from None
-        if meta.get("format") != CKPT_FORMAT:
-            raise BadInput(f"{path}: checkpoint format {meta.get('format')!r}, expected {CKPT_FORMAT!r}")
+        path, meta, tensors = read_state(folder, CKPT_FORMAT)
         if meta.get("recipe_sha256") != recipe_digest(self.recipe) or meta.get("block") != self.info.id:
             raise BadInput(f"{path}: checkpoint was written for another recipe or block "
                            f"(block {meta.get('block')!r}, recipe {str(meta.get('recipe_sha256'))[:12]}), "
@@ -724,23 +581,10 @@ class Trainer:
                 if tuple(sd[k].shape) != tuple(v.shape) or sd[k].dtype != v.dtype:
                     raise BadInput(f"{path}: tensor model.{k} is {sd[k].dtype} {tuple(sd[k].shape)}, expected "
                                    f"{v.dtype} {tuple(v.shape)}")
-            name_of = {id(p): n for n, p in self.model.named_parameters()}
-            new_state = {}
-            for p in self.params:
-                n = name_of[id(p)]
-                keys = [f"optim.{n}.{k}" for k in ("exp_avg", "exp_avg_sq", "step")]
-                if all(k in tensors for k in keys):
-                    ea, eq, st = (tensors[k] for k in keys)
-                    if tuple(ea.shape) != tuple(p.shape) or tuple(eq.shape) != tuple(p.shape):
-                        raise BadInput(f"{path}: optimizer state of {n} has shape {tuple(ea.shape)}, expected "
-                                       f"{tuple(p.shape)}")
-                    new_state[p] = {"step": st.clone(), "exp_avg": ea.to(p.device).clone(),
-                                    "exp_avg_sq": eq.to(p.device).clone()}
+            restore_adam(self.opt, {id(p): n for n, p in self.model.named_parameters()}, tensors, "optim.", path)
             occ_sd = {k[len("occupancy."):]: v for k, v in tensors.items() if k.startswith("occupancy.")}
             self.model.load_state_dict(sd)
             self.model.occupancy.load_state_dict(occ_sd)
-            for p, st in new_state.items():
-                self.opt.state[p] = st
             self.gen.set_state(tensors["rng.torch"])
             torch.set_rng_state(tensors["rng.global"])
             self.stats = json.loads(meta.get("stats", "{}")) or self.stats
@@ -751,114 +595,8 @@ class Trainer:
         except (KeyError, ValueError, RuntimeError, TypeError, json.JSONDecodeError) as e:
             raise BadInput(f"{path}: damaged checkpoint ({type(e).__name__}: {e})") from None
         self.step, self.wall = step, wall
-        log_path = Path(folder) / "log.jsonl"
-        lines = []
-        if log_path.is_file():
-            for i, line in enumerate(log_path.read_text().splitlines()):
-                if line.strip():
-                    try:
-                        lines.append(json.loads(line))
-                    except json.JSONDecodeError:
-                        raise BadInput(f"{log_path}:{i + 1}: not a JSON line") from None
-        self.log_lines = lines
-        self.model.occupancy.limit = self.prior
-        self.model.occupancy._refresh()
-
-
-# ------------------------------------------------------------------------------------- the artifact
-
-
-def write_submodel(out: Path, trainer: Trainer, metrics: dict) -> None:
-    from safetensors.torch import save_file
-
-    from citymath.field import N_CHANNELS, PLANE_AXES, RANGE_DENSITY, RANGE_FEATURES
-
-    m = trainer.model
-    m.field.set_level_fraction(1.0)
-    t = {k: v.detach().cpu().contiguous() for k, v in m.state_dict().items()}
-    occ = m.occupancy
-    occupied = occ.occupied
-    t["occupancy.density"] = occ.density.cpu().contiguous()
-    t["occupancy.occupied"] = occupied.to(torch.uint8).cpu().contiguous()
-    save_file(t, str(out / "model.safetensors"), metadata={"format": MODEL_FORMAT, "block": trainer.info.id})
-    r = trainer.recipe
-    info = trainer.info
-    write_json(out / "model.json", {
-        "format": MODEL_FORMAT,
-        "stage": STAGE,
-        "stage_version": VERSION,
-        "block": info.id,
-        "local_frame": {"center": [float(v) for v in info.center], "scale": float(info.scale),
-                        "rule": "local = (world - center) * scale (float64 subtraction first)"},
-        "cell": [float(v) for v in info.cell],
-        "z_range": [float(v) for v in info.z_range],
-        "field": m.cfg.to_json(),
-        "channels": ["density", "r", "g", "b", "f0", "f1", "f2", "f3"][:N_CHANNELS],
-        "range_density": list(RANGE_DENSITY),
-        "range_features": list(RANGE_FEATURES),
-        "activation": {"density": "exp(clamp(v, -14, 14) - 1)", "rgb": "sigmoid", "features": "sigmoid"},
-        "plane_axes": [list(a) for a in PLANE_AXES],
-        "contracted_coordinates": "MERF contraction of block-local points, [-2, 2]^3, training axes",
-        "sampling": {"step_contracted": r.step_size, "samples_per_edge": r.samples, "early_stop": r.early_stop},
-        "occupancy": {"resolution": occ.resolution, "threshold": occ.threshold,
-                      "occupied_fraction": float(occupied.float().mean())},
-        "deferred_mlp": None if m.deferred is None else {"inputs": 34, "hidden": [m.cfg.deferred_hidden] * m.cfg.deferred_layers,
-                                                         "outputs": 3, "activation": "relu, sigmoid output",
-                                                         "view_encoding_degree": 4},
-        "lambertian": m.cfg.lambertian,
-        "background": "white at evaluation; random colours in training",
-        "metrics": metrics,
-        "recipe": to_dict(r),
-    })
-
-
-def load_submodel(folder: Path | str, device: str | torch.device = "cpu"):
-    """A trained submodel folder -> ``citymath.field.SubModel`` (eval mode, on ``device``).
-
-    ``grid_values(p)`` / ``plane_values(k, uv)`` give the pre-activation 8 channels of the grid and of
-    plane k at contracted points; ``render_rays(origins, dirs)`` renders block-local rays;
-    ``model.meta`` holds the block id and local frame (``center``, ``scale``)."""
-    from safetensors import SafetensorError, safe_open
-
-    from citymath.field import FieldConfig, SubModel
-
-    folder = Path(folder)
-    meta = read_json(folder / "model.json", "model.json")
-    if meta.get("format") != MODEL_FORMAT:
-        raise BadInput(f"{folder / 'model.json'}: format {meta.get('format')!r}, expected {MODEL_FORMAT!r}")
-    try:
-        cfg = parse(FieldConfig, meta["field"], "field")
-        occ_meta = meta["occupancy"]
-        model = SubModel(cfg, int(occ_meta["resolution"]), float(meta["sampling"]["step_contracted"]),
-                         float(occ_meta["threshold"]),
-                         meta={"block": meta["block"], "center": meta["local_frame"]["center"],
-                               "scale": meta["local_frame"]["scale"], "cell": meta.get("cell"),
-                               "z_range": meta.get("z_range")})
-    except (KeyError, TypeError) as e:
-        raise BadInput(f"{folder / 'model.json'}: missing or malformed key {e}") from None
-    path = folder / "model.safetensors"
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            t = {k: f.get_tensor(k) for k in f.keys()}
-    except FileNotFoundError:
-        raise BadInput(f"{path}: model weights not found") from None
-    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
-        raise BadInput(f"{path}: not readable ({type(e).__name__}: {e})") from None
-    occ = {k: t.pop(k) for k in list(t) if k.startswith("occupancy.")}
-    try:
-        model.load_state_dict(t)
-    except RuntimeError as e:
-        raise BadInput(f"{path}: weights do not match model.json ({str(e).splitlines()[0]})") from None
-    o = model.occupancy
-    if "occupancy.density" in occ:
-        o.density = occ["occupancy.density"].float()
-    if "occupancy.occupied" in occ:
-        o.seed = occ["occupancy.occupied"].bool()
-        o.use_seed = True
-        o.threshold = math.inf  # exactly the stored occupied cells
-        o._refresh()
-    model.eval()
-    return model.to(device)
+        self.events = Log(read_log(folder))
+        self.model.occupancy.set_limit(self.prior)
 
 
 # ---------------------------------------------------------------------------------------------- run
@@ -881,9 +619,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     log = log or (lambda s: print(s, file=sys.stderr, flush=True))
-    torch.set_flush_denormal(True)
-    threads = configure_threads()
-    device = _device()
+    threads, device = configure()
     t_start = time.perf_counter()
     info, rays, evals, pts, ground = load_block(Path(inputs["scene"]), Path(inputs["partition"]), recipe.block,
                                                 recipe, log)
@@ -895,11 +631,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
             trainer.load_checkpoint(Path(latest))
             resumed = True
     setup_s = time.perf_counter() - t_start
-    log_path = out / "log.jsonl"
-    with open(log_path, "w") as lf:
-        for line in trainer.log_lines:
-            lf.write(json.dumps(line, sort_keys=True, allow_nan=False) + "\n")
-        trainer.log_file = lf
+    with trainer.events.open(out / "log.jsonl"):
         if resumed:
             trainer.event({"event": "resumed", "from_step": trainer.step})
         else:
@@ -948,7 +680,6 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
             if ckpt is not None and r.ckpt_every and s % r.ckpt_every == 0 and s < r.steps:
                 trainer.save_checkpoint(ckpt)
                 tick()
-        trainer.log_file = None
     if last_eval is None:  # resumed after the last step: evaluate once
         ev = trainer.evaluate()
         last_eval = {"loss": None, **ev}
@@ -958,7 +689,11 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
                "rays_per_s": last_eval.get("rays_per_s"), "rays_per_cpu_s": last_eval.get("rays_per_cpu_s"),
                "samples_per_ray": last_eval.get("samples_per_ray"),
                "train_rays": len(rays), "eval_views": len(evals), "threads": threads, "device": str(device)}
-    write_submodel(out, trainer, metrics)
+    write_submodel(out, trainer.model, info, stage=STAGE, stage_version=VERSION, metrics=metrics,
+                   recipe=to_dict(recipe),
+                   extra={"sampling": {"step_contracted": recipe.step_size, "samples_per_edge": recipe.samples,
+                                       "early_stop": recipe.early_stop},
+                          "background": "white at evaluation; random colours in training"})
     return metrics
 
 

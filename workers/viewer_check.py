@@ -38,7 +38,6 @@ import argparse
 import contextlib
 import functools
 import http.server
-import math
 import os
 import sys
 import tempfile
@@ -180,11 +179,6 @@ def far_view(manifest: dict, like: View, width: int, height: int) -> View | None
 # --------------------------------------------------------------------------- browser
 
 
-def _psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = float(((np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2).mean())
-    return -10.0 * math.log10(max(mse, 1e-12))
-
-
 class Browser:
     """One headless Chromium page on the served site: ``draw`` renders a view and returns the viewer's
     frame stats, ``pixels`` reads the float image back."""
@@ -302,6 +296,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     if not ok:  # the machine, not the input: never a rollback of the run; retried (another node may have it)
         raise FileNotFoundError(f"viewer_check: {why} on {os.uname().nodename}")
     from citymath import baked_render as br
+    from citymath.metrics import psnr_np
     from workers import package
     from workers.bake import write_png
 
@@ -334,13 +329,13 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
                                                                          v.c2w[:, 3])}
                 row = {"view": v.name, "width": v.width, "height": v.height, "blocks": ids,
                        "levels": sorted({manifest["blocks"][index[i]]["level"] for i in ids}),
-                       "cut_matches": set(st["cut"]) == cut, "psnr": _psnr(img, ref),
+                       "cut_matches": set(st["cut"]) == cut, "psnr": psnr_np(img, ref),
                        "first_s": first, "frame_ms": ms}
                 if v.photo is not None:
                     gt = v.photo.load_image(v.width / v.photo.width)
                     if gt.shape[:2] == img.shape[:2]:
-                        row["psnr_browser_vs_gt"] = _psnr(img, gt)
-                        row["psnr_reference_vs_gt"] = _psnr(ref, gt)
+                        row["psnr_browser_vs_gt"] = psnr_np(img, gt)
+                        row["psnr_reference_vs_gt"] = psnr_np(ref, gt)
                 write_png(out / "views" / f"{v.name}_browser.png", _to8(img))
                 write_png(out / "views" / f"{v.name}_reference.png", _to8(ref))
                 rows.append(row)

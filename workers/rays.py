@@ -1,0 +1,274 @@
+"""Rays from the photos, as the training stages use them (docs/design.md §6.6, §7).
+
+- :class:`BlockMasks`: a block's pixel masks (the partition's ``masks/<id>.npz``, one packed bit
+  array ``cam_<k>`` per camera: the pixels whose ray trains or evaluates the block);
+- :func:`to_local`: world -> block-local coordinates (docs/design.md §3.2: float64 subtraction first);
+- :func:`sparse_depth_targets`: per pixel the distance of the visible sparse point there, and the
+  camera's near bound (0.8 x the distance of the nearest one: no floaters in front of the lens);
+  :class:`NearBounds` caches the near bound of each camera in the world frame;
+- :func:`masked_rays` and :func:`load_rays`: rays, photo colours and near bounds of masked pixels;
+- :class:`View`, :func:`make_view`: a held-out view at some image scale; :func:`evaluate_cut`: PSNR,
+  SSIM and the seam PSNR of a cut of blocks on views; :func:`viewer_scale`: the image scale at which
+  the viewer would use a level (docs/design.md §7.2, §7.3).
+
+One failure policy: a mask, photo or camera that is missing or does not fit is a ``BadInput``
+naming the file.
+"""
+
+from __future__ import annotations
+
+import math
+import zipfile
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from workers.common import BadInput
+
+
+class BlockMasks:
+    """The pixel masks of one block, read from the partition folder at once."""
+
+    def __init__(self, partition_dir: Path | str, block_id: str):
+        self.path = Path(partition_dir) / "masks" / f"{block_id}.npz"
+        try:
+            with np.load(self.path, allow_pickle=False) as z:
+                self.packed = {k: z[k] for k in z.files}
+        except FileNotFoundError:
+            raise BadInput(f"{self.path}: mask file of block {block_id!r} not found") from None
+        except (OSError, ValueError, EOFError, zlib.error, zipfile.BadZipFile) as e:
+            raise BadInput(f"{self.path}: cannot read the block's pixel masks ({e})") from None
+
+    def get(self, k: int, cam) -> np.ndarray:
+        """(H, W) bool mask of scene camera ``k`` (``cam``: its ``Camera``, for the size and name)."""
+        key = f"cam_{k}"
+        if key not in self.packed:
+            raise BadInput(f"{self.path}: no mask {key!r} for camera {cam.name}")
+        h, w = cam.height, cam.width
+        bits = np.unpackbits(np.asarray(self.packed[key], dtype=np.uint8))
+        if bits.size < h * w:
+            raise BadInput(f"{self.path}:{key}: mask has {bits.size} bits, expected {h * w} ({w}x{h} pixels)")
+        return bits[: h * w].astype(bool).reshape(h, w)
+
+
+def to_local(x: np.ndarray, center: np.ndarray, scale: float) -> np.ndarray:
+    """World (float64) -> block-local float64: subtract in float64 first, then scale."""
+    return (np.asarray(x, dtype=np.float64) - center) * scale
+
+
+def sparse_depth_targets(points_local: np.ndarray, cam, center: np.ndarray, scale: float,
+                         heights=None, rel_tol: float = 0.03, window: int = 2,
+                         clearance: float = 0.0) -> tuple[np.ndarray, float]:
+    """Per-pixel ray distance (block-local units) to the visible sparse point in that pixel (NaN where
+    none), and the camera's near bound (0.8 x the distance of its nearest visible point; 0 if none).
+
+    Visibility, two tests: a z-buffer (a point survives if its depth is within ``rel_tol`` of the
+    nearest point projected within ``window`` pixels) and, for a 2.5D city, the height field of the
+    points (``heights.lookup(xy)``, train_block's ``HeightField``; None: no such test): the segment
+    from the camera to the point (up to 3 % before it) must stay above the height field less
+    ``clearance``, else a building is in the way."""
+    h, w = cam.height, cam.width
+    out = np.full(h * w, np.nan, dtype=np.float64)
+    if len(points_local) == 0:
+        return out.reshape(h, w), 0.0
+    c_local = to_local(cam.center, center, scale)
+    R = np.asarray(cam.c2w, dtype=np.float64)[:, :3]
+    rel = points_local - c_local
+    xc = rel @ R  # camera coordinates (OpenCV)
+    z = xc[:, 2]
+    ok = z > 1e-9
+    u = cam.fx * xc[:, 0] / np.where(ok, z, 1) + cam.cx
+    v = cam.fy * xc[:, 1] / np.where(ok, z, 1) + cam.cy
+    ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    if not ok.any():
+        return out.reshape(h, w), 0.0
+    sel = np.nonzero(ok)[0]
+    ui, vi, zi = np.floor(u[sel]).astype(int), np.floor(v[sel]).astype(int), z[sel]
+    dist = np.linalg.norm(rel[sel], axis=1)
+    zbuf = np.full((h, w), np.inf)
+    np.minimum.at(zbuf, (vi, ui), zi)
+    pad = np.pad(zbuf, window, constant_values=np.inf)
+    zmin = np.full((h, w), np.inf)
+    for dy in range(2 * window + 1):
+        for dx in range(2 * window + 1):
+            zmin = np.minimum(zmin, pad[dy:dy + h, dx:dx + w])
+    vis = zi <= zmin[vi, ui] * (1 + rel_tol)
+    if heights is not None and vis.any():
+        f = np.linspace(0.0, 0.97, 48)[None, :, None]
+        p = c_local[None, None, :] + f * rel[sel][:, None, :]  # (n, 48, 3)
+        hz = heights.lookup(torch.from_numpy(p[..., :2])).numpy()
+        vis &= ~(p[..., 2] < hz - clearance).any(1)
+    if not vis.any():
+        return out.reshape(h, w), 0.0
+    order = np.argsort(-zi[vis])  # far first, so nearer points overwrite
+    flat = (vi[vis] * w + ui[vis])[order]
+    out[flat] = dist[vis][order]
+    return out.reshape(h, w), 0.8 * float(dist[vis].min())
+
+
+class NearBounds:
+    """Per-camera near bound (world units) as train_block computes it: 0.8 x the distance of the
+    nearest sparse point visible in the view (the z-buffer test of :func:`sparse_depth_targets` in the
+    world frame; train_block's extra height-field test is skipped: it only removes points behind
+    nearer ones, which never hold the minimum). 0 for a view that sees no point."""
+
+    def __init__(self, scene):
+        self.scene = scene
+        self.pts = np.asarray(scene.points, dtype=np.float64).reshape(-1, 3)
+        self._cache: dict[int, float] = {}
+
+    def __call__(self, k: int) -> float:
+        if k not in self._cache:
+            _, near = sparse_depth_targets(self.pts, self.scene.cameras[k], np.zeros(3), 1.0, None)
+            self._cache[k] = float(near)
+        return self._cache[k]
+
+
+def masked_rays(cam, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World origins and unit directions (float64) and photo colours of the pixels of ``mask``
+    (bool HxW); BadInput naming the photo when its size is not the camera's."""
+    img = cam.load_image()
+    if img.shape[:2] != (cam.height, cam.width):
+        raise BadInput(f"{cam.image_path()}: image is {img.shape[1]}x{img.shape[0]}, expected "
+                       f"{cam.width}x{cam.height}")
+    o, d = cam.rays()
+    return o[mask], d[mask], img[mask]
+
+
+@dataclass
+class RaySet:
+    """World rays (float64 origins and unit directions), their photo colours and near bounds."""
+
+    o: torch.Tensor
+    d: torch.Tensor
+    rgb: torch.Tensor
+    near: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.o.shape[0])
+
+    def take(self, idx: torch.Tensor) -> "RaySet":
+        return RaySet(self.o[idx], self.d[idx], self.rgb[idx], self.near[idx])
+
+
+def load_rays(scene, cameras: list[int], masks: dict[int, np.ndarray], near: NearBounds) -> RaySet:
+    """Rays of ``cameras`` at the pixels of ``masks[k]`` (bool HxW)."""
+    o_all, d_all, c_all, n_all = [], [], [], []
+    for k in cameras:
+        m = masks.get(k)
+        if m is None or not m.any():
+            continue
+        o, d, rgb = masked_rays(scene.cameras[k], m)
+        o_all.append(o)
+        d_all.append(d)
+        c_all.append(rgb)
+        n_all.append(np.full(int(m.sum()), near(k)))
+    if not o_all:
+        return RaySet(torch.zeros(0, 3, dtype=torch.float64), torch.zeros(0, 3, dtype=torch.float64),
+                      torch.zeros(0, 3), torch.zeros(0, dtype=torch.float64))
+    return RaySet(torch.from_numpy(np.concatenate(o_all)), torch.from_numpy(np.concatenate(d_all)),
+                  torch.from_numpy(np.concatenate(c_all)).float(), torch.from_numpy(np.concatenate(n_all)))
+
+
+# ------------------------------------------------------------------------------- held-out views
+
+
+@dataclass
+class View:
+    """One held-out view at some image scale: photo, world rays of every pixel, near bound."""
+
+    name: str
+    camera: int
+    scale: float
+    image: torch.Tensor  # (H, W, 3)
+    o: torch.Tensor  # (H*W, 3) float64
+    d: torch.Tensor
+    near: float
+    mask: torch.Tensor | None = None  # (H, W) bool: pixels that count (None: all)
+
+
+def make_view(scene, k: int, scale: float, near: NearBounds, mask: np.ndarray | None = None) -> View:
+    cam = scene.cameras[k]
+    img = cam.load_image(scale)
+    o, d = cam.rays(scale)
+    h, w = img.shape[:2]
+    return View(cam.name, k, float(scale), torch.from_numpy(np.ascontiguousarray(img)).float(),
+                torch.from_numpy(o.reshape(-1, 3)), torch.from_numpy(d.reshape(-1, 3)), near(k),
+                None if mask is None else torch.from_numpy(mask.reshape(h, w)))
+
+
+def box_distance(p: np.ndarray, block) -> float:
+    """Euclidean distance from p to the block's box (cell x z range; 0 inside), as the viewer's LOD cut."""
+    lo = np.array([block.cell[0], block.cell[2], block.z_range[0]], dtype=np.float64)
+    hi = np.array([block.cell[1], block.cell[3], block.z_range[1]], dtype=np.float64)
+    return float(np.linalg.norm(np.maximum(0.0, np.maximum(lo - p, p - hi))))
+
+
+def voxel_size(model, block) -> float:
+    """World size of the finest baked texel of a block: 4 / (res * scale), res = T (or S)."""
+    cfg = model.cfg
+    res = cfg.triplane_resolution or cfg.grid_resolution
+    return 4.0 / (res * float(block.scale))
+
+
+def viewer_scale(cam, blocks, models: dict) -> tuple[float, float]:
+    """(image scale, handover distance) at which the viewer (focal length of ``cam``, 1 texel per pixel)
+    would use the level of ``blocks``: s = min(1, dist / handover), dist = nearest block box."""
+    f = math.sqrt(cam.fx * cam.fy)
+    hand = max(voxel_size(models[b.id], b) for b in blocks) * f
+    dist = min(box_distance(cam.center, b) for b in blocks)
+    return min(1.0, max(dist, 1e-9) / hand), hand
+
+
+def z_slab(blocks) -> tuple[float, float]:
+    return min(float(b.z_range[0]) for b in blocks), max(float(b.z_range[1]) for b in blocks)
+
+
+@torch.no_grad()
+def evaluate_cut(cut, views: list[View], mlp, early_stop: float = 1e-4, seam_boxes=None, slab=None,
+                 chunk: int = 8192, device="cpu", targets: list | None = None, preds: list | None = None) -> dict:
+    """PSNR (mean over views, pooled), SSIM and, with ``seam_boxes``/``slab``, the seam PSNR (pooled
+    over pixels whose ray crosses >= 2 of those prisms inside the slab) of a cut on ``views``.
+    ``targets``: images to compare with instead of the photos; ``preds``: a list that receives the
+    renders (H, W, 3)."""
+    from citymath.composite import composite, seam_mask
+    from citymath.metrics import mse_to_psnr, psnr, ssim
+
+    ps, ss = [], []
+    se = n = 0.0
+    se_seam = n_seam = se_in = n_in = 0.0
+    n_px = 0
+    for i, v in enumerate(views):
+        h, w = v.image.shape[:2]
+        out = composite(cut, v.o.to(device), v.d.to(device), v.near, 1.0, mlp, early_stop=early_stop, chunk=chunk)
+        pred = out["rgb"].clamp(0, 1).cpu().view(h, w, 3)
+        if preds is not None:
+            preds.append(pred)
+        gt = v.image if targets is None else targets[i]
+        m = v.mask if v.mask is not None else torch.ones(h, w, dtype=torch.bool)
+        if not bool(m.any()):
+            continue
+        err = ((pred - gt) ** 2).sum(-1)  # (H, W)
+        ps.append(psnr(pred, gt, m))
+        ss.append(ssim(pred, gt, None if v.mask is None else m))
+        se += float(err[m].sum())
+        n += 3.0 * float(m.sum())
+        n_px += int(m.sum())
+        if seam_boxes is not None:
+            sm = seam_mask(v.o, v.d, torch.full((h * w,), v.near, dtype=torch.float64), seam_boxes,
+                           slab[0], slab[1]).view(h, w) & m
+            se_seam += float(err[sm].sum())
+            n_seam += 3.0 * float(sm.sum())
+            se_in += float(err[m & ~sm].sum())
+            n_in += 3.0 * float((m & ~sm).sum())
+    res = {"psnr": float(np.mean(ps)) if ps else None, "ssim": float(np.mean(ss)) if ss else None,
+           "psnr_pooled": mse_to_psnr(se / n) if n else None, "views": len(ps), "pixels": n_px}
+    if seam_boxes is not None:
+        res["seam_psnr"] = mse_to_psnr(se_seam / n_seam) if n_seam else None
+        res["seam_mse"] = se_seam / n_seam if n_seam else None
+        res["seam_pixels"] = int(n_seam // 3)
+        res["nonseam_psnr"] = mse_to_psnr(se_in / n_in) if n_in else None
+    return res
