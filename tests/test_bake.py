@@ -272,7 +272,7 @@ def test_occupancy_renders_start_at_the_block_interval():
             calls.append((np.array(o), np.array(d), np.array(t_min)))
             c = torch.tensor([[0.5, 0.0, 0.0]], dtype=torch.float64).repeat(len(o), 1)
             one = torch.ones(len(o), dtype=torch.float64)
-            return c, 0.5 * one, 50.0 * one, c, torch.as_tensor(d, dtype=torch.float64)
+            yield c, 0.5 * one, 50.0 * one, c, torch.as_tensor(d, dtype=torch.float64)
 
     o_w = np.array([[-5.0, 0.5, 0.5], [-5.0, 9.0, 0.5], [1.0, 0.5, 0.5]])
     d_w = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])

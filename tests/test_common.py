@@ -158,3 +158,21 @@ def test_save_tensors_is_deterministic_and_readable(tmp_path):
         assert f.metadata() == {"format": "x/1", "block": "L0_0_0", "zeta": "z", "alpha": "a"}
         assert f.get_tensor("b").tolist() == [0.0, 1.0, 2.0]
         assert f.get_tensor("a").shape == (2, 2)
+
+
+def test_load_recipe_takes_a_run_config_without_the_section(tmp_path):
+    import dataclasses
+
+    from workers.common import load_recipe
+
+    @dataclasses.dataclass
+    class R:
+        steps: int = 3
+
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text("name: x\nsource: {kind: synth}\ntrain: {steps: 9}\n")
+    assert load_recipe(R, cfg, section="train").steps == 9
+    assert load_recipe(R, cfg, section="bake").steps == 3  # no bake section: defaults
+    plain = tmp_path / "recipe.yaml"
+    plain.write_text("steps: 5\n")
+    assert load_recipe(R, plain, section="bake").steps == 5

@@ -229,9 +229,9 @@ class SubModelSource:
 
     def render_samples(self, o_local: np.ndarray, d_local: np.ndarray, t_min: np.ndarray | None = None,
                        chunk: int = 4096):
-        """Render rays with the model's own sampler from local distance ``t_min`` on (None: 0):
-        (contracted points (K, 3), weights (K,), sigma (K,), local points (K, 3), ray directions (K, 3))."""
-        outs = []
+        """Render rays with the model's own sampler from local distance ``t_min`` on (None: 0); yields
+        per chunk of rays (contracted points (K, 3), weights (K,), sigma (K,), local points (K, 3),
+        ray directions (K, 3)), so that a caller keeps only what it needs (memory: one chunk)."""
         o = torch.as_tensor(o_local, dtype=torch.float32)
         d = torch.as_tensor(d_local, dtype=torch.float32)
         tm0 = torch.zeros(o.shape[0]) if t_min is None else torch.as_tensor(t_min, dtype=torch.float32)
@@ -242,12 +242,8 @@ class SubModelSource:
                 ri = s.ray_indices
                 tm = 0.5 * (s.t0 + s.t1).double()
                 xl = o[a:a + chunk][ri].double() + tm[:, None] * d[a:a + chunk][ri].double()
-                outs.append((s.positions.double(), r["weights"].double(), r["sigma"].double(), xl,
-                             d[a:a + chunk][ri].double()))
-        if not outs:
-            z = torch.zeros(0, 3, dtype=torch.float64)
-            return z, z[:, 0], z[:, 0], z, z
-        return tuple(torch.cat(v) for v in zip(*outs))
+                yield (s.positions.double(), r["weights"].double(), r["sigma"].double(), xl,
+                       d[a:a + chunk][ri].double())
 
 
 class AnalyticSource:
@@ -451,25 +447,27 @@ def occupancy_samples(source, o_local: np.ndarray, d_local: np.ndarray, t0: np.n
     there: as the block contributes to a composite, where whatever lies in front belongs to other
     blocks. (Rendering the whole ray instead lets the model's own coarse far field in front dim the
     block's surfaces below the weight threshold: measured on toycity L0_1_1, 1.8 dB lost in the bake.)"""
-    info: dict[str, Any] = {"n_rays": int(o_local.shape[0])}
+    info: dict[str, Any] = {"n_rays": int(o_local.shape[0]), "n_samples": 0, "n_alive_samples": 0}
+    kept = []
+
+    def keep(c: torch.Tensor, w: torch.Tensor, alpha: torch.Tensor) -> None:
+        alive = (w > recipe.weight_threshold) & (alpha > recipe.alpha_threshold)
+        info["n_samples"] += int(w.shape[0])
+        info["n_alive_samples"] += int(alive.sum())
+        kept.append(c[alive])
+
     if hasattr(source, "render_samples"):
         hit = np.asarray(t1 > t0)
-        c, w, sigma, xl, dl = source.render_samples(o_local[hit], d_local[hit], t_min=np.maximum(t0[hit], 0.0))
-        step_world = world_step(xl, dl, step)
-        alpha = -torch.expm1(-sigma * step_world)
+        for c, w, sigma, xl, dl in source.render_samples(o_local[hit], d_local[hit], t_min=np.maximum(t0[hit], 0.0)):
+            keep(c, w, -torch.expm1(-sigma * world_step(xl, dl, step)))
         info["sampler"] = "model"
     else:
         samples: list = []
         br.march(o_local, d_local, t0, t1, step, source_field_fn(source, batch=recipe.batch), settings, samples)
-        if samples:
-            c, w, alpha = (torch.cat(v) for v in zip(*samples))
-        else:
-            c, w, alpha = torch.zeros(0, 3, dtype=torch.float64), torch.zeros(0), torch.zeros(0)
+        for c, w, alpha in samples:
+            keep(c, w, alpha)
         info["sampler"] = "viewer"
-    keep = (w > recipe.weight_threshold) & (alpha > recipe.alpha_threshold)
-    info["n_samples"] = int(w.shape[0])
-    info["n_alive_samples"] = int(keep.sum())
-    return c[keep], info
+    return (torch.cat(kept) if kept else torch.zeros(0, 3, dtype=torch.float64)), info
 
 
 def occupancy_grids(alive: np.ndarray, resolution: int, source=None) -> dict[int, np.ndarray]:

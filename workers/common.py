@@ -258,8 +258,9 @@ def load_recipe(cls: type[T], path: str | os.PathLike | None = None, sets: typin
         if loaded is not None and not isinstance(loaded, dict):
             raise BadInput(f"{path}: expected a mapping of recipe keys")
         data = dict(loaded or {})
-        if section is not None and isinstance(data.get(section), dict):
-            data = dict(data[section])
+        # a run config (it names its source) without this stage's section means the defaults
+        if section is not None and (isinstance(data.get(section), dict) or "source" in data):
+            data = dict(data.get(section) or {})
         where = str(path)
     for item in sets:
         if "=" not in item:
