@@ -33,6 +33,7 @@ import playwright.sync_api as playwright_sync  # noqa: E402
 from bench import viewer_scene as vs  # noqa: E402
 from citymath import baked_render as br  # noqa: E402
 from citymath.geometry import visibility_order  # noqa: E402
+from citymath.metrics import psnr_np  # noqa: E402
 
 W, H = 64, 48
 K = vs.intrinsics(W, H, 50.0)
@@ -42,11 +43,6 @@ CAMERAS = {  # name: (eye, target); levels the LOD rule must pick
     "street": ((0.3, -1.0, 0.5), (0.6, 1.5, 0.4)),          # level 0 only
 }
 PSNR_MIN = 35.0
-
-
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = float(((np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2).mean())
-    return -10.0 * math.log10(max(mse, 1e-12))
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +134,7 @@ def test_render_matches_reference(shared_page, scene, name):
     order = visibility_order(np.asarray(eye[:2]), rects).tolist()
     assert order == list(range(len(ids))), (ids, order)
     ref = vs.reference_render(scene, ids, K, c2w)
-    p = psnr(img, ref["rgb"])
+    p = psnr_np(img, ref["rgb"])
     print(f"\n[viewer] {name}: {len(ids)} blocks drawn (levels {sorted(levels)}), PSNR {p:.1f} dB vs reference")
     assert p >= PSNR_MIN, f"{name}: PSNR {p:.2f} dB < {PSNR_MIN}"
     assert np.isfinite(img).all()
@@ -153,7 +149,7 @@ def test_per_block_mlps_match_reference(browser, server, scene):
         st, img = render(page, c2w)
         ids = [d["id"] for d in st["drawn"]]
         ref = vs.reference_render(scene, ids, K, c2w, "manifest_per_block.json")
-        p = psnr(img, ref["rgb"])
+        p = psnr_np(img, ref["rgb"])
         print(f"\n[viewer] per-block MLPs, mixed: PSNR {p:.1f} dB")
         assert p >= PSNR_MIN
     finally:
