@@ -41,6 +41,7 @@ from citymath.composite import composite, owns  # noqa: E402
 from citymath.metrics import mse_to_psnr  # noqa: E402
 from orchestrator import plan as planmod  # noqa: E402
 from orchestrator.cli import open_store  # noqa: E402
+from orchestrator.store import StoreError, is_plan_record, run_config_name  # noqa: E402
 from orchestrator import config as configmod  # noqa: E402
 from workers.ingest import Scene  # noqa: E402
 from workers.partition import Partition  # noqa: E402
@@ -51,8 +52,8 @@ HEADING = "## Fidelity of independently trained blocks"
 
 
 def newest_run(store, name: str) -> str:
-    runs = [r for r in store.list_runs() if r.get("state") == "succeeded" and r["run_id"].startswith(name + "-")
-            and not r.get("meta", {}).get("plan")]
+    runs = [r for r in store.list_runs() if r.get("state") == "succeeded" and not is_plan_record(r)
+            and run_config_name(r) == name]
     if not runs:
         raise SystemExit(f"no succeeded run of {name!r} in the store: run it first")
     return runs[-1]["run_id"]
@@ -178,7 +179,11 @@ def main(argv: list[str] | None = None) -> int:
     for path in args.configs:
         cfg, base = configmod.load(path, args.store)
         store = open_store(cfg, base)
-        runs = [r for r in args.run if r.startswith(cfg.name + "-")] or [newest_run(store, cfg.name)]
+        try:
+            runs = [r for r in args.run if run_config_name(store.get_run(r)) == cfg.name]
+        except StoreError as e:
+            raise SystemExit(f"--run: {e}") from None
+        runs = runs or [newest_run(store, cfg.name)]
         results = {}
         for run_id in runs:
             results[run_id] = score_run(store, run_id)

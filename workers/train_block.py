@@ -410,7 +410,6 @@ class Trainer:
         self.rays = Rays(*(getattr(rays, f.name).to(device) for f in dataclasses.fields(Rays)))
         self.evals = evals
         params = [p for p in self.model.parameters() if p.requires_grad]
-        self.params = params
         self.opt = torch.optim.Adam(params, lr=recipe.lr, betas=(0.9, 0.99), eps=1e-15)
         self.step = 0
         self.wall = 0.0

@@ -169,7 +169,7 @@ class FsspecIO:
         except FileNotFoundError:
             return None
         except (NotImplementedError, AttributeError, TypeError, ValueError):
-            pass
+            pass  # this filesystem has no modified(): read the time from info() below
         try:
             info = self.fs.info(path)
         except FileNotFoundError:
