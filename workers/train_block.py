@@ -69,7 +69,7 @@ from workers.submodel import (Log, adam_tensors, configure, level_schedule, lr_s
                               recipe_digest, restore_adam, save_state, write_submodel)
 
 STAGE = "train_block"
-VERSION = 1
+VERSION = 2
 CKPT_FORMAT = "cityweb.train_block.ckpt/1"
 
 
@@ -113,7 +113,7 @@ class Recipe:
     occupancy_probe: int = doc("prior cells probed per update (the field's density at a random point in "
                                "each), so that cells the field fills come back", 32768)
     prior_until: float = doc("fraction of the steps during which every prior cell stays occupied (a cell "
-                             "dropped later comes back only through the probes)", 0.3)
+                             "dropped later comes back only through the probes)", 0.6)
     prior_margin: float = doc("margin above the points' height field and below the ground, in "
                               "occupancy cells of the core cube", 2.0)
     prior_radius: float = doc("horizontal radius of the height field's max filter, in occupancy cells "
@@ -132,7 +132,7 @@ class Recipe:
     charbonnier_eps: float = doc("Charbonnier epsilon of the RGB loss", 5e-3)
     distortion_weight: float = doc("weight of the distortion loss", 0.01)
     sparsity_weight: float = doc("weight of the sparsity loss on random points of occupied cells (the opacity "
-                                 "of one core-cube step there)", 0.1)
+                                 "of one core-cube step there)", 0.02)
     sparsity_points: int = doc("random points per step for the sparsity loss", 4096)
     accumulation_weight: float = doc("weight of the accumulation (opacity) entropy loss", 0.05)
     depth_weight: float = doc("weight of the sparse-point depth loss", 0.1)
@@ -348,9 +348,10 @@ class HeightField:
 
 def geometry_prior(occ, points_local: np.ndarray, ground_local: float, margin: float, radius: float) -> torch.Tensor:
     """Prior occupancy (R^3 bool): the slab between the ground and the points' height field (+margin),
-    the dilated points and the shell (the outermost cells: the sky, and the far field under the ground
-    too; docs/benchmarks.md measures what seeding it above the ground only would change). ``margin``
-    and ``radius`` are block-local lengths."""
+    the dilated points and the sky: the outermost cells above the ground. The shell under the ground
+    stays out: seeded, the fields paint the ground onto the far side of the earth, far behind the
+    blocks, and the composite of the blocks turns to holes (docs/benchmarks.md, "Fidelity of
+    independently trained blocks"). ``margin`` and ``radius`` are block-local lengths."""
     from citymath.contraction import contract, uncontract
 
     r = occ.resolution
@@ -371,8 +372,8 @@ def geometry_prior(occ, points_local: np.ndarray, ground_local: float, margin: f
     zmax = pool(zc[None, None], 2, stride=1)[0, 0]
     zmin = -pool(-zc[None, None], 2, stride=1)[0, 0]
     top = pool(hc[None, None], 2, stride=1)[0, 0] + margin
-    prior = (zmax >= ground_local - margin) & (zmin <= top)
-    prior = prior.view(r, r, r)
+    above = zmax >= ground_local - margin
+    prior = (above & (zmin <= top)).view(r, r, r)
     # the dilated points and the sky shell
     occ_pts = torch.zeros(r ** 3, dtype=torch.float32)
     if len(pts):
@@ -380,7 +381,7 @@ def geometry_prior(occ, points_local: np.ndarray, ground_local: float, margin: f
     occ_pts = torch.nn.functional.max_pool3d(occ_pts.view(1, 1, r, r, r), 3, stride=1, padding=1).view(r, r, r) > 0
     ax = torch.arange(r)
     edge = (ax < 1) | (ax >= r - 1)
-    shell = edge[:, None, None] | edge[None, :, None] | edge[None, None, :]
+    shell = (edge[:, None, None] | edge[None, :, None] | edge[None, None, :]) & above.view(r, r, r)
     return (prior | occ_pts | shell).to(dev)
 
 
