@@ -190,8 +190,69 @@ class MERFField(nn.Module):
         vals = self._plane_raw(k, torch.cat(corners)).view(4, uv.shape[0], N_CHANNELS)
         return sum(weights[c] * vals[c] for c in range(4))
 
+    # -- the lattice tables: the fast path of the lattice field while it is frozen
+    def _version(self) -> tuple:
+        return tuple(p._version for p in self.parameters())
+
+    def lattice_tables(self):
+        """(grid (S, S, S, 8), [plane (T, T, 8)] * 3): the dequantized parts at every voxel and
+        texel centre, what the bake stores. Computed once per parameter state (about 3M field
+        evaluations at S = 128, T = 512: seconds, 90 MB) and kept while the parameters stay as they
+        are: in-place updates (an optimizer step, ``load_state_dict``) bump their versions and drop
+        the tables."""
+        key = self._version()
+        cached = getattr(self, "_tables", None)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        self._tables = None
+        dev = self.vmin.device
+        with torch.no_grad():
+            S = self.cfg.grid_resolution
+            c = (torch.arange(S, device=dev, dtype=torch.float32) + 0.5) * (4.0 / S) - 2.0
+            grid = torch.cat([self._grid_raw(torch.stack(torch.meshgrid(c[i:i + 1], c, c, indexing="ij"), -1).view(-1, 3))
+                              for i in range(S)]).view(S, S, S, N_CHANNELS)
+            planes = []
+            if self.has_planes:
+                T = self.cfg.triplane_resolution
+                u = (torch.arange(T, device=dev, dtype=torch.float32) + 0.5) * (4.0 / T) - 2.0
+                uv = torch.stack(torch.meshgrid(u, u, indexing="ij"), -1).view(-1, 2)
+                planes = [torch.cat([self._plane_raw(k, uv[a:a + 65536]) for a in range(0, len(uv), 65536)])
+                          .view(T, T, N_CHANNELS) for k in range(len(self.plane_enc))]
+        self._tables = (key, (grid, planes))
+        return grid, planes
+
+    def _tables_usable(self) -> bool:
+        """The fast path serves evaluation of a frozen field: no autograd, no trainable parameter."""
+        return not torch.is_grad_enabled() and not any(p.requires_grad for p in self.parameters())
+
+    @classmethod
+    def _interpolate(cls, table: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """Multilinear interpolation of a (res,)*D + (8,) table of centre values at (N, D) contracted
+        points, with :meth:`_lattice`'s clamping (what ``_grid_lattice``/``_plane_lattice`` compute)."""
+        dim = p.shape[1]
+        res = table.shape[0]
+        i0, f, _ = cls._lattice(p, res)
+        i0 = i0.long()
+        flat = table.view(-1, N_CHANNELS)
+        strides = [res ** (dim - 1 - a) for a in range(dim)]
+        out = 0.0
+        for c in range(2 ** dim):
+            b = [(c >> a) & 1 for a in range(dim)]
+            idx = sum((i0[:, a] + b[a]) * strides[a] for a in range(dim))
+            w = torch.ones_like(f[:, 0])
+            for a in range(dim):
+                w = w * (f[:, a] if b[a] else 1.0 - f[:, a])
+            out = out + w[:, None] * flat[idx]
+        return out
+
     def values(self, p_contracted: torch.Tensor) -> torch.Tensor:
         """(N, 3) -> (N, 8) summed pre-activation values (grid + three planes)."""
+        if self.cfg.simulate_lattice and self._tables_usable():
+            grid, planes = self.lattice_tables()
+            v = self._interpolate(grid, p_contracted)
+            for k, table in enumerate(planes):
+                v = v + self._interpolate(table, p_contracted[:, list(PLANE_AXES[k])])
+            return v
         if self.cfg.simulate_lattice:
             v = self._grid_lattice(p_contracted)
             for k in range(len(self.plane_enc)):

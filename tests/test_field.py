@@ -97,6 +97,37 @@ def test_simulated_lattice_matches_field_on_voxel_centres():
     assert torch.allclose(f.values(mid), 0.5 * (f.grid_values(a) + f.grid_values(b)), atol=1e-4)
 
 
+def test_lattice_tables_equal_the_simulated_lattice_and_follow_parameter_updates():
+    """The frozen fast path (tables of centre values, interpolated) equals the reference
+    (``_grid_lattice`` / ``_plane_lattice``) everywhere, the clamped border and beyond it included;
+    an optimizer step drops the tables."""
+    import dataclasses
+
+    torch.manual_seed(2)
+    f = MERFField(dataclasses.replace(SMALL, simulate_lattice=True))
+    with torch.no_grad():
+        for p in f.parameters():
+            p.normal_(0, 0.5)
+    pts = torch.cat([torch.rand(3000, 3) * 4.2 - 2.1,
+                     torch.tensor([[-2.0, -2.0, -2.0], [2.0, 2.0, 2.0], [-1.9999, 1.9999, 0.0], [2.5, -3.0, 0.1]])])
+    with torch.no_grad():
+        ref = f.values(pts)  # parameters trainable: the reference path
+    f.requires_grad_(False)
+    with torch.no_grad():
+        fast = f.values(pts)
+    assert f.lattice_tables() is f.lattice_tables() and torch.allclose(fast, ref, atol=1e-5)
+    f.requires_grad_(True)
+    opt = torch.optim.SGD(f.parameters(), lr=0.1)
+    f.values(pts[:64]).square().sum().backward()
+    opt.step()
+    with torch.no_grad():
+        ref2 = f.values(pts)
+    f.requires_grad_(False)
+    with torch.no_grad():
+        fast2 = f.values(pts)
+    assert not torch.allclose(ref2, ref) and torch.allclose(fast2, ref2, atol=1e-5)
+
+
 def test_level_fraction_coarse_to_fine():
     f = MERFField(SMALL)
     f.set_level_fraction(0.25)

@@ -117,6 +117,47 @@ def test_model_set_layout_and_shared_mlp(refined, chain):
         assert mj["stage"] == "refine" and mj["deferred_mlp"]["shared"] is True and mj["level"] == b.level
 
 
+def test_the_shared_mlp_is_wider_and_starts_as_the_largest_blocks(refined, chain):
+    from citymath.deferred_mlp import DeferredMLP
+
+    out, _ = refined
+    width = rf.Recipe().mlp_hidden
+    dj = json.loads((out / "deferred_mlp.json").read_text())
+    assert dj["hidden"] == [width, width] and width > 16
+    for b in chain["part"].blocks:
+        m = load_submodel(out / "blocks" / b.id)
+        assert m.cfg.deferred_hidden == width and m.deferred.layers[0].out_features == width
+    torch.manual_seed(3)
+    narrow, wide = DeferredMLP(16, 2), DeferredMLP(width, 2)
+    for p in narrow.parameters():
+        p.data.normal_(0, 0.5)
+    rf.embed_mlp(wide, narrow)
+    x = torch.rand(257, 3), torch.rand(257, 4), torch.nn.functional.normalize(torch.randn(257, 3), dim=-1)
+    assert torch.allclose(wide(*x), narrow(*x), atol=1e-6)
+    with pytest.raises(ValueError, match="layers"):
+        rf.embed_mlp(DeferredMLP(width, 3), narrow)
+
+
+def test_phase1_distils_the_mixture(chain):
+    """With the mixture as phase 1's target, the shared MLP moves toward the blocks' own MLPs
+    blended by their weights: its error against that mixture falls."""
+    r = parse(rf.Recipe, {**FAST, "mlp_steps": 60, "mlp_pool": 512, "mlp_batch": 256, "mlp_init": "fresh"}, "refine")
+    R = rf.Refiner(r, inputs_of(chain), torch.device("cpu"), lambda s: None)
+    R.set_trainable(False)
+    pool = R.blend_pool()[0]
+    idx = torch.arange(pool["rgb"].shape[0])
+    rgb_d = pool["diffuse"] + (1 - pool["opacity"])[:, None]
+
+    def err() -> float:
+        with torch.no_grad():
+            pred = rgb_d + R.mlp(rgb_d, pool["features"], pool["d"])
+            return float((pred - R.mixture_target(0, pool, idx, rgb_d)).abs().mean())
+
+    e0 = err()
+    R.phase1(lambda obj: None)
+    assert err() < 0.5 * e0
+
+
 def test_metrics_before_and_after(refined):
     out, m = refined
     for tag in ("before", "mlp_only", "after"):

@@ -60,6 +60,8 @@ evaluation and :func:`write_model_set`.
 from __future__ import annotations
 
 import argparse
+import copy
+import dataclasses
 import json
 import math
 import sys
@@ -96,7 +98,13 @@ class Recipe:
     mlp_batch: int = doc("phase 1: rays per step", 4096)
     mlp_lr: float = doc("phase 1: Adam learning rate of the MLP", 5e-3)
     mlp_init: str = doc("initial shared MLP: 'largest' (the deferred MLP of the level-0 block with the "
-                        "most training rays) or 'fresh'", "largest")
+                        "most training rays, embedded in the first units when mlp_hidden is wider) or 'fresh'",
+                        "largest")
+    mlp_hidden: int = doc("hidden width of the shared MLP (0: the blocks' width). One MLP stands in for "
+                          "every block's, whose features were learned apart: it needs more units", 64)
+    mlp_target: str = doc("phase 1 target: 'mixture' (distil the blocks' own MLPs, blended by their "
+                          "blend weights, so the joint phase starts where the blocks were) or 'photos'",
+                          "mixture")
     steps: int = doc("phase 2: joint steps (submodels + MLP; 0: skip)", 200)
     rays_per_batch: int = doc("phase 2: rays per step", 1024)
     lr: float = doc("phase 2: Adam learning rate of the submodels' fields", 2e-3)
@@ -113,6 +121,9 @@ class Recipe:
     eval_max_views: int = doc("held-out views per evaluation (0: all)", 0)
     eval_scale: float = doc("image scale of the level-0 evaluation renders", 1.0)
     eval_lod: bool = doc("also evaluate each coarse level from the distance at which the viewer uses it", True)
+    simulate_lattice: bool = doc("after the evaluation before refinement, evaluate every field on its bake "
+                                 "lattice (MERF trains so): what bake stores is then what was refined "
+                                 "(the continuous fields lose 2-5 dB in the bake; phase 2 costs ~8x)", True)
     ckpt_every: int = doc("phase-2 steps between checkpoints (0: none)", 100)
     seed: int = doc("random seed (rays, jitter, backgrounds)", 0)
 
@@ -122,6 +133,8 @@ class Recipe:
         need(self, self.mlp_batch >= 1, "mlp_batch", ">= 1")
         need(self, self.mlp_lr > 0, "mlp_lr", "> 0")
         need(self, self.mlp_init in ("largest", "fresh"), "mlp_init", "'largest' or 'fresh'")
+        need(self, self.mlp_hidden >= 0, "mlp_hidden", ">= 0")
+        need(self, self.mlp_target in ("mixture", "photos"), "mlp_target", "'mixture' or 'photos'")
         need(self, self.steps >= 0, "steps", ">= 0")
         need(self, self.rays_per_batch >= 1, "rays_per_batch", ">= 1")
         need(self, self.lr > 0, "lr", "> 0")
@@ -194,9 +207,13 @@ class Refiner:
         if not self.lambertian:
             m0 = self.models[max(lv0, key=lambda b: (b.n_rays, b.id)).id]
             cfg = m0.cfg
-            self.mlp = DeferredMLP(cfg.deferred_hidden, cfg.deferred_layers).to(device)
+            width = recipe.mlp_hidden or cfg.deferred_hidden
+            if width < cfg.deferred_hidden and recipe.mlp_init == "largest":
+                raise BadInput(f"recipe: mlp_hidden {width} is narrower than the blocks' deferred MLPs "
+                               f"({cfg.deferred_hidden}): mlp_init 'largest' cannot start from one")
+            self.mlp = DeferredMLP(width, cfg.deferred_layers).to(device)
             if recipe.mlp_init == "largest":
-                self.mlp.load_state_dict(m0.deferred.state_dict())
+                embed_mlp(self.mlp, m0.deferred)
             self.mlp_source = m0.meta.get("block") if recipe.mlp_init == "largest" else "fresh"
         # fields trainable in phase 2, the blocks' own MLPs never (replaced by the shared one)
         for m in self.models.values():
@@ -240,6 +257,13 @@ class Refiner:
         self.phase = 0
         self.wall = 0.0
 
+    def use_lattice(self) -> None:
+        """Every field evaluated on its bake lattice from here on (``citymath.field``'s
+        ``simulate_lattice``; frozen fields through its precomputed tables), and so written out."""
+        for m in self.models.values():
+            m.cfg = dataclasses.replace(m.cfg, simulate_lattice=True)
+            m.field.cfg = m.cfg
+
     # -- rendering with the current MLP
     def mlp_or_mixture(self, before: bool):
         if self.lambertian:
@@ -276,8 +300,25 @@ class Refiner:
             out = composite(self.cuts[l], rs.o.to(self.device), rs.d.to(self.device), rs.near.to(self.device), 0.0,
                             None, early_stop=r.early_stop, chunk=8192)
             pools[l] = {"diffuse": out["diffuse"], "features": out["features"], "opacity": out["opacity"],
-                        "d": rs.d.float().to(self.device), "rgb": rs.rgb.to(self.device)}
+                        "d": rs.d.float().to(self.device), "rgb": rs.rgb.to(self.device),
+                        "weight": out["block_weight"]}
         return pools
+
+    def mixture_target(self, level: int, pool: dict, idx: torch.Tensor, rgb_d: torch.Tensor) -> torch.Tensor:
+        """The blocks' own deferred MLPs blended by their blend weights (``citymath.composite``'s
+        ``mlp="mixture"``) on pool rays ``idx``: what the independent blocks rendered."""
+        blocks = self.cuts[level]
+        have = [k for k, pb in enumerate(blocks) if getattr(pb.model, "deferred", None) is not None]
+        feats, dirs = pool["features"][idx], pool["d"][idx]
+        if not have:
+            return rgb_d
+        w = pool["weight"][idx][:, have]
+        tot = w.sum(1, keepdim=True)
+        w = torch.where(tot > 1e-6, w / tot.clamp(min=1e-6), torch.full_like(w, 1.0 / len(have)))
+        res = 0.0
+        for j, k in enumerate(have):
+            res = res + w[:, j:j + 1] * blocks[k].model.deferred(rgb_d, feats, dirs)
+        return rgb_d + res
 
     def phase1(self, logw) -> None:
         from citymath import losses
@@ -294,12 +335,17 @@ class Refiner:
             p.requires_grad_(True)
         opt = torch.optim.Adam(params, lr=r.mlp_lr, betas=(0.9, 0.99), eps=1e-15)
         for s in range(r.mlp_steps):
-            pool = pools[self.level_of_step(s + 1) if self.level_of_step(s + 1) in pools else 0]
+            level = self.level_of_step(s + 1) if self.level_of_step(s + 1) in pools else 0
+            pool = pools[level]
             n = pool["rgb"].shape[0]
             idx = torch.randint(0, n, (min(r.mlp_batch, n),), generator=self.gen).to(self.device)
             bg = (torch.rand(len(idx), 3, generator=self.gen) if r.random_background else torch.ones(len(idx), 3)).to(self.device)
             rgb_d = pool["diffuse"][idx] + (1 - pool["opacity"][idx])[:, None] * bg
-            target = pool["rgb"][idx]  # photos are opaque: the background never shows
+            if r.mlp_target == "mixture":
+                with torch.no_grad():
+                    target = self.mixture_target(level, pool, idx, rgb_d)
+            else:
+                target = pool["rgb"][idx]  # photos are opaque: the background never shows
             lr = r.mlp_lr * (r.lr_final_factor ** (s / max(1, r.mlp_steps)))
             for g in opt.param_groups:
                 g["lr"] = lr
@@ -406,6 +452,8 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
               "mlp_init": getattr(R, "mlp_source", None), "lod_views": {str(k): v for k, v in R.lod_info.items()}})
     if "before" not in results:
         record(R, results, "before", "before", logw, log, before=True)
+    if recipe.simulate_lattice:
+        R.use_lattice()
     if R.phase == 0:
         R.set_trainable(False)
         R.phase1(logw)
@@ -488,7 +536,8 @@ def write_model_set(out: Path, R: Refiner, results: dict) -> None:
     for b in R.part.blocks:
         m = R.models[b.id]
         if R.mlp is not None:
-            m.deferred.load_state_dict(R.mlp.state_dict())
+            m.cfg = dataclasses.replace(m.cfg, deferred_hidden=R.mlp.layers[0].out_features)
+            m.deferred = copy.deepcopy(R.mlp)
         src = R.src_meta[b.id]
         line = {"event": "refined", "block": b.id, "wall_s": round(R.wall, 3), "step": R.step}
         write_submodel(blocks_dir / b.id, m, b, stage=STAGE, stage_version=VERSION,
@@ -500,6 +549,24 @@ def write_model_set(out: Path, R: Refiner, results: dict) -> None:
     write_json(out / "modelset.json", {"format": MODEL_SET_FORMAT, "blocks": sorted(R.models),
                                        "levels": R.levels, "shared_mlp": R.mlp is not None,
                                        "recipe": to_dict(R.recipe)})
+
+
+@torch.no_grad()
+def embed_mlp(wide, narrow) -> None:
+    """Make ``wide`` (a DeferredMLP with at least ``narrow``'s hidden width and as many layers)
+    compute exactly ``narrow``'s function: ``narrow``'s weights in its first units, the extra units'
+    incoming weights left as initialized (so they can learn) and their outgoing weights zero.
+
+    Example: narrow 34 -> 16 -> 16 -> 3 into wide 34 -> 64 -> 64 -> 3: layer 0 rows 0..15 copied,
+    layer 1 [0:16, 0:16] copied and columns 16..63 zero, layer 2 [:, 0:16] copied, [:, 16:] zero."""
+    if len(wide.layers) != len(narrow.layers):
+        raise ValueError(f"embed_mlp: {len(narrow.layers)} layers into {len(wide.layers)}")
+    for k, (a, b) in enumerate(zip(wide.layers, narrow.layers)):
+        o, i = b.weight.shape
+        if k > 0:
+            a.weight[:, i:] = 0.0
+        a.weight[:o, :i] = b.weight
+        a.bias[:o] = b.bias
 
 
 def write_mlp(out: Path, mlp, extra: dict | None = None) -> None:

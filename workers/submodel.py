@@ -225,7 +225,9 @@ def write_submodel(out: Path, model, block, *, stage: str, stage_version: int, m
 
 
 def load_submodel(folder: Path | str, device: str | torch.device = "cpu"):
-    """A submodel folder -> ``citymath.field.SubModel`` (eval mode, on ``device``).
+    """A submodel folder -> ``citymath.field.SubModel`` (eval mode, frozen: no parameter requires
+    grad, so a lattice field evaluates through its tables; a stage that trains it turns that on; on
+    ``device``).
 
     ``grid_values(p)`` / ``plane_values(k, uv)`` give the pre-activation 8 channels of the grid and of
     plane k at contracted points; ``render_rays(origins, dirs)`` renders block-local rays;
@@ -266,7 +268,7 @@ def load_submodel(folder: Path | str, device: str | torch.device = "cpu"):
         o.density = occ["occupancy.density"].float()
     if "occupancy.occupied" in occ:
         o.set_occupied(occ["occupancy.occupied"].bool())
-    model.eval()
+    freeze(model)
     return model.to(device)
 
 
