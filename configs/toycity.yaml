@@ -15,9 +15,9 @@ train:
   eval_every: 300
   ckpt_every: 300
 lod:
-  steps: 200
+  steps: 400
 refine:
-  mlp_steps: 150
+  mlp_steps: 1000
   steps: 100
 store:
   url: .store
