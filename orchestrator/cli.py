@@ -14,6 +14,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 from workers.common import BadInput
 
@@ -159,7 +160,8 @@ def cmd_run(args) -> int:
         return 2
     ok = all(r.state.value in ("done", "cached") for r in runs.values())
     store.finish_run(run_id, "succeeded" if ok else "failed")
-    print(monitor.summary(runs, time.time() - t0))
+    predicted = node_predictions(cfg, base, store, {n: r.digest for n, r in runs.items()})
+    print(monitor.summary(runs, time.time() - t0, predicted))
     print(f"run {run_id} ({mode}): {'succeeded' if ok else 'failed'}; store {store.url}")
     scenes = _scenes_dir(store, base)
     if ok and "package" in runs and scenes is None:
@@ -254,7 +256,37 @@ def cmd_status(args) -> int:
         elif rec.get("interrupted"):
             state += " (interrupted)"
         print(f"{rec['run_id']}: {state}  " + ", ".join(f"{v} {k}" for k, v in sorted(states.items())))
+    from orchestrator.store import is_plan_record, run_config_name
+
+    own = [r for r in runs if run_config_name(r) == cfg.name and not is_plan_record(r)]
+    nodes = own[-1].get("nodes", {}) if own else {}
+    if nodes:  # this config's newest run node by node: measured time and peak memory beside the prediction
+        from orchestrator import monitor
+        from orchestrator.dag import State
+
+        rows = {name: SimpleNamespace(state=State(n["state"]), wall_s=n.get("wall_s") or 0.0,
+                                      attempts=n.get("attempts", 0), metrics=n.get("metrics") or {},
+                                      usage=n.get("usage") or {}) for name, n in nodes.items()}
+        predicted = node_predictions(cfg, base, store, {name: n.get("outputs") for name, n in nodes.items()})
+        print(monitor.summary(rows, 0.0, predicted).rsplit("\n", 1)[0])
     return 0
+
+
+def node_predictions(cfg, base, store, digests: dict[str, str | None]) -> dict[str, tuple[float, float]]:
+    """node -> (seconds, host GB) the cost model predicts for a run whose ingest and partition
+    artifacts are ``digests['ingest']``, ``digests['partition']`` (as ``plan`` prints them); empty
+    before both exist."""
+    from orchestrator import costmodel, plan as planmod
+    from workers import ingest, partition
+
+    if not (digests.get(planmod.INGEST) and digests.get(planmod.PARTITION)):
+        return {}
+    part = partition.Partition.load(store.materialize(digests[planmod.PARTITION]))
+    scene = ingest.Scene.load(store.materialize(digests[planmod.INGEST]))
+    cam = scene.cameras[0]
+    pred = costmodel.predict(cfg, costmodel.blocks_from_partition(part), n_eval_views=len(scene.eval),
+                             image_size=(cam.width, cam.height), base=base)
+    return {t.name: (t.seconds, t.host_gb) for t in pred.tasks}
 
 
 def cmd_report(args) -> int:

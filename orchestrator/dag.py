@@ -26,6 +26,7 @@ from orchestrator import monitor
 from orchestrator.hashing import hash_struct, stage_key
 from orchestrator.plan import Node, Plan, source_of
 from orchestrator.store import Fenced, Store, StoreError, hash_tree
+from orchestrator.usage import PeakMemory
 from workers.common import BadInput, parse, to_dict
 
 
@@ -63,6 +64,7 @@ class NodeRun:
     started: float | None = None  # epoch seconds of the task body's start and end (computed nodes)
     ended: float | None = None
     live: dict = field(default_factory=dict)  # newest step/loss/PSNR the task published
+    usage: dict = field(default_factory=dict)  # peak memory of the computation (orchestrator.usage)
 
 
 def should_retry(error: BaseException, attempts: int, max_retries: int) -> bool:
@@ -117,15 +119,16 @@ def execute(store_url: str, stage_name: str, recipe: dict, inputs: dict[str, str
     t0 = time.time()
     try:
         sink = (lambda values: store.put_live(run_id, name, values)) if run_id else None
-        with monitor.watch_log(out / "log.jsonl", name, sink=sink) as live:
+        with monitor.watch_log(out / "log.jsonl", name, sink=sink) as live, PeakMemory() as peak:
             ckpt = store.checkpointer(key, claim=True)  # fences any older attempt still running
             metrics = stage.run(rec, folders, out, ckpt=ckpt) or {}
         wall = time.time() - t0
         ckpt.check()  # an attempt that was taken over records nothing
         digest = store.put_tree(out)
-        store.put_action(key, digest, metrics=metrics, wall_s=wall, ray_task_id=_task_id())
+        used = peak.as_dict()
+        store.put_action(key, digest, metrics=metrics, wall_s=wall, ray_task_id=_task_id(), usage=used)
         return {"digest": digest, "metrics": metrics, "wall_s": wall, "node_id": _node_id(),
-                "started": t0, "ended": time.time(), "live": dict(live)}
+                "started": t0, "ended": time.time(), "live": dict(live), "usage": used}
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
@@ -243,8 +246,10 @@ class Driver:
                 out.append(r)
         return out
 
-    def _finish(self, r: NodeRun, digest: str, metrics: dict, wall: float, state: State) -> None:
+    def _finish(self, r: NodeRun, digest: str, metrics: dict, wall: float, state: State,
+                usage: dict | None = None) -> None:
         r.state, r.digest, r.metrics, r.wall_s = state, digest, metrics, wall
+        r.usage = dict(usage or {})
         for new in self.expand(r.node, lambda: self.store.materialize(digest)):
             self.runs[new.name] = NodeRun(new)
         monitor.count_node(r.node.stage, state.value)
@@ -256,6 +261,7 @@ class Driver:
             "outputs": r.digest, "inputs": sorted(d.split("/")[0] for d in self._inputs(r).values()), "wall_s": round(r.wall_s, 3), "attempts": r.attempts,
             "metrics": r.metrics, "error": r.error, "node_id": r.node_id,
             **({"live": r.live} if r.live else {}),
+            **({"usage": r.usage} if r.usage else {}),
             **({"started": r.started, "ended": r.ended} if r.ended is not None else {})}
             for name, r in self.runs.items()})
         self.on_change(self)
@@ -288,7 +294,7 @@ class Driver:
         if hit is not None:
             self._awaiting.pop(r.node.name, None)
             self._finish(r, hit["outputs"], hit.get("metrics", {}), hit.get("wall_s", 0.0),
-                         State.CACHED)
+                         State.CACHED, hit.get("usage"))
             return
         if self._awaiting.get(r.node.name, 0.0) > time.time():
             return  # another attempt holds the key: poll its action (run() sleeps meanwhile)
@@ -405,7 +411,7 @@ class Driver:
             return
         r.node_id, r.started, r.ended = out.get("node_id"), out.get("started"), out.get("ended")
         r.live = out.get("live") or r.live
-        self._finish(r, out["digest"], out["metrics"], out["wall_s"], State.DONE)
+        self._finish(r, out["digest"], out["metrics"], out["wall_s"], State.DONE, out.get("usage"))
 
 
 def discard_run(store: Store, run_id: str, runs: dict[str, NodeRun],

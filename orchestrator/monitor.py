@@ -193,16 +193,23 @@ def _bar(done: int, total: int, width: int = 20) -> str:
 HEADLINE = ("psnr", "ssim", "lpips", "baked_psnr", "steps", "n_blocks", "n_images", "n_cameras")
 
 
-def summary(runs: dict, wall_s: float) -> str:
-    """The end-of-run table: node, state, time, cached or computed, headline metric."""
-    rows = [("node", "state", "time_s", "attempts", "metrics")]
+def summary(runs: dict, wall_s: float, predicted: dict[str, tuple[float, float]] | None = None) -> str:
+    """The end-of-run table: node, state, time, attempts, peak host memory, headline metrics.
+
+    ``predicted`` (node -> (seconds, host GB), the cost model's, ``orchestrator.costmodel``) adds
+    each node's prediction beside its measured time and peak RSS (GB = 1e9 bytes)."""
+    pred = predicted or {}
+    rows = [("node", "state", "time_s", "pred_s", "peak_gb", "pred_gb", "attempts", "metrics")]
     for name, r in runs.items():
         m = {k: v for k, v in (r.metrics or {}).items() if isinstance(v, (int, float, str))}
         keys = [k for k in HEADLINE if k in m] + [k for k in m if k not in HEADLINE]
         shown = ", ".join(f"{k}={m[k]:.4g}" if isinstance(m[k], float) else f"{k}={m[k]}"
                           for k in keys[:4])
-        rows.append((name, r.state.value, f"{r.wall_s:.1f}", str(r.attempts), shown))
-    widths = [max(len(row[i]) for row in rows) for i in range(5)]
+        peak = (r.usage or {}).get("peak_rss_gb")
+        ps, pg = pred.get(name, (None, None))
+        rows.append((name, r.state.value, f"{r.wall_s:.1f}", _num(ps, ".0f"), _num(peak, ".2f"),
+                     _num(pg, ".2f"), str(r.attempts), shown))
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
     lines = ["  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in rows]
     computed = sum(r.state.value == "done" for r in runs.values())
     cached = sum(r.state.value == "cached" for r in runs.values())
@@ -210,3 +217,7 @@ def summary(runs: dict, wall_s: float) -> str:
     lines.append(f"{len(runs)} nodes: {computed} computed, {cached} cached, {failed} failed; "
                  f"wall {wall_s:.1f}s")
     return "\n".join(lines)
+
+
+def _num(x: float | None, fmt: str) -> str:
+    return "-" if x is None else format(x, fmt)

@@ -74,8 +74,13 @@ def test_rerun_hits_cache_and_recipe_change_recomputes_only_dependents(tmp_path)
         assert rec["nodes"][b]["live"]["psnr"] == pytest.approx(last_eval["psnr"])
         assert rec["nodes"][b]["live"]["step"] == max(x["step"] for x in lines if "step" in x)
     assert not store.live("r1")  # the run ended: nothing left in live/
+    # every computed node records its peak memory; a cache hit keeps the computation's
+    assert all(r.usage["peak_rss_gb"] > 0.05 for r in first.values())
     second, _ = run_inline(path, "r2")
     assert counts(second) == {State.DONE: 0, State.CACHED: 9, State.FAILED: 0}
+    assert {n: r.usage for n, r in second.items()} == {n: r.usage for n, r in first.items()}
+    rec2 = next(r for r in store.list_runs() if r["run_id"] == "r2")
+    assert rec2["nodes"]["refine"]["usage"] == first["refine"].usage
     # A bake setting reruns the bakes; the package reruns only if a baked artifact changed
     # (content addressing cuts off downstream work when a new recipe gives the same bytes).
     path = tiny_config(tmp_path, bake={"alpha_threshold": 0.02, "plane_dilation": 3})

@@ -57,8 +57,10 @@ class RecordsMixin:
         return f"actions/{key[:2]}/{key}.json"
 
     def put_action(self, key: str, outputs: str, *, metrics: Mapping[str, Any] | None = None,
-                   wall_s: float | None = None, ray_task_id: str | None = None) -> dict:
+                   wall_s: float | None = None, ray_task_id: str | None = None,
+                   usage: Mapping[str, Any] | None = None) -> dict:
         """Record that stage ``key`` produced tree ``outputs``; written last, after its objects.
+        ``usage``: what computing it took (peak memory, ``orchestrator.usage``), kept for cache hits.
 
         Raises ``MissingObject`` if the tree or any of its files is not in the store, so a record
         can never point at objects that are not there.
@@ -73,6 +75,8 @@ class RecordsMixin:
             "outputs_size": len(tree.manifest()), "metrics": dict(metrics or {}), "wall_s": wall_s,
             "host": self._host, "ray_task_id": ray_task_id, "created": timestamp(),
         }
+        if usage:
+            record["usage"] = dict(usage)
         record["checksum"] = _record_checksum(record)
         self._io.write_atomic(self._act(key), json_bytes(record))
         return record
