@@ -10,6 +10,9 @@ import OpenImageIO as oiio  # noqa: F401  (before pycolmap)
 import dataclasses
 import hashlib
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -421,9 +424,11 @@ def test_sfm_recovers_the_poses(tmp_path):
 
 # ----------------------------------------------------------------------------------------------- town
 
-# The city's tiny output as it was before the town style existed: sha256 over "path\0sha256(file)\n"
-# of every file in path order (images, depth, sparse/*.bin, synth.json).
-TINY_CITY_DIGEST = "9dde97538bf42463eb38f9c3934583c277e6b82c6baa96ac14725ac8239c7fcd"
+# The city's tiny output: sha256 over "path\0sha256(file)\n" of every file in path order (images,
+# depth, sparse/*.bin, synth.json). Its images and depth maps are as they were before the town style
+# existed; the float64 poses and points changed in their last bits once synth stopped using BLAS for
+# them (the digest had depended on the CPU's BLAS kernel: see test_output_does_not_depend_on_the_blas_kernel).
+TINY_CITY_DIGEST = "94504353c6d9c567f08656f9f0b1f367f07248a9832e6899995b43a38306287c"
 
 TOWN = {
     "style": "town", "seed": 2, "width": 40, "height": 30, "supersample": 1,
@@ -448,6 +453,23 @@ def _tree_digest(folder: Path) -> str:
     for rel, data in sorted(_files(folder).items()):
         h.update(f"{rel}\0{hashlib.sha256(data).hexdigest()}\n".encode())
     return h.hexdigest()
+
+
+@pytest.mark.slow
+def test_output_does_not_depend_on_the_blas_kernel(tmp_path):
+    """OpenBLAS picks its kernel by CPU; with an older one forced, synth writes the same bytes (on an
+    AVX-512 machine np.linalg.norm and @ gave other last bits for the poses than with AVX2)."""
+    code = ("import sys, hashlib; sys.path[:0] = [sys.argv[1], sys.argv[2]]; import test_synth as ts; "
+            "from pathlib import Path; from workers import synth; out = Path(sys.argv[3]); "
+            "synth.run(ts.tiny(), {}, out); print(ts._tree_digest(out))")
+    got = set()
+    for core in ("", "Haswell", "Sandybridge"):
+        env = {**os.environ, "OPENBLAS_CORETYPE": core} if core else dict(os.environ)
+        p = subprocess.run([sys.executable, "-c", code, str(Path(__file__).parent), str(Path(__file__).parents[1]),
+                            str(tmp_path / (core or "native"))], capture_output=True, text=True, env=env, timeout=300)
+        assert p.returncode == 0, p.stderr[-2000:]
+        got.add(p.stdout.split()[-1])
+    assert got == {TINY_CITY_DIGEST}
 
 
 def test_city_output_is_unchanged_by_the_town(tiny_out):

@@ -700,7 +700,7 @@ class Camera:
 
     def project(self, X: np.ndarray):
         """Pixel coordinates (N, 2) and camera z (N,) of world points (N, 3)."""
-        p = (X - self.C) @ self.R
+        p = _rows_times(X - self.C, self.R.T)
         with np.errstate(divide="ignore", invalid="ignore"):
             uv = np.stack([self.fx * p[:, 0] / p[:, 2] + self.cx, self.fy * p[:, 1] / p[:, 2] + self.cy], -1)
         return uv, p[:, 2]
@@ -1085,13 +1085,18 @@ def render(city: City, recipe: Recipe, cam: Camera) -> tuple[np.ndarray, np.ndar
 # --------------------------------------------------------------------------------------- cameras
 
 
+def _length(v: np.ndarray) -> float:
+    """|v| of a 3-vector without BLAS (``np.linalg.norm`` is a BLAS dot: see ``_rows_times``)."""
+    return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+
+
 def _look_at(C: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:
     f = target - C
-    f /= np.linalg.norm(f)
+    f /= _length(f)
     r = np.cross(f, [0.0, 0.0, 1.0])
-    if np.linalg.norm(r) < 1e-9:
+    if _length(r) < 1e-9:
         r = np.array([1.0, 0.0, 0.0])
-    r /= np.linalg.norm(r)
+    r /= _length(r)
     d = np.cross(f, r)
     cr, sr = math.cos(roll), math.sin(roll)
     r, d = cr * r + sr * d, -sr * r + cr * d
@@ -1212,9 +1217,17 @@ def _clearance(city: City, C: np.ndarray) -> float:
 # ----------------------------------------------------------------------------------------- COLMAP
 
 
+def _rows_times(x: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """``x @ M.T`` for x (..., 3) and M (3, 3) as exact elementwise products and sums. BLAS picks its
+    kernel by CPU (AVX-512 or AVX2, with or without FMA), so ``@`` differs in the last bit between
+    machines; the sparse model's float64 poses and points must not (the store keys what follows
+    by their digest, and tests pin it). The images and depth maps are quantized and stay exact anyway."""
+    return x[..., 0, None] * M[:, 0] + x[..., 1, None] * M[:, 1] + x[..., 2, None] * M[:, 2]
+
+
 def _w2c(cam_c2w: np.ndarray) -> np.ndarray:
     R, C = cam_c2w[:, :3], cam_c2w[:, 3]
-    return np.concatenate([R.T, (-R.T @ C)[:, None]], 1)
+    return np.concatenate([R.T, -_rows_times(C, R.T)[:, None]], 1)
 
 
 def texture_score(image: np.ndarray) -> np.ndarray:
@@ -1277,7 +1290,7 @@ def sample_points(recipe: Recipe, cams: list[Camera], depths: list[np.ndarray], 
         vv, uu = np.mgrid[0:H, 0:W]
         ray = np.stack([(uu + 0.5 - cam.cx) / cam.fx, (vv + 0.5 - cam.cy) / cam.fy, np.ones_like(uu, float)], -1)
         fin = np.isfinite(depth)
-        X = cam.C + (ray * np.where(fin, depth, 0.0)[..., None].astype(np.float64)) @ cam.R.T
+        X = cam.C + _rows_times(ray * np.where(fin, depth, 0.0)[..., None].astype(np.float64), cam.R)
         ok = fin & (np.abs(X[..., 0]) <= lim) & (np.abs(X[..., 1]) <= lim)
         if town:
             ok = textured_pixels(images[i], ok, recipe.town.texture_fraction)
@@ -1343,7 +1356,7 @@ def build_reconstruction(recipe: Recipe, cams: list[Camera], names: list[str], x
     for i, (cam, name) in enumerate(zip(cams, names)):
         w2c = _w2c(cam.c2w)
         if offset is not None:
-            w2c[:, 3] = w2c[:, 3] - w2c[:, :3] @ offset
+            w2c[:, 3] = w2c[:, 3] - _rows_times(offset, w2c[:, :3])
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(w2c[:, :3]), w2c[:, 3])
         img = pycolmap.Image(name=name, keypoints=kps[i], camera_id=1, image_id=i + 1)
         rec.add_image_with_trivial_frame(img, pose)
