@@ -19,3 +19,21 @@ def write_section(heading: str, text: str, path: Path = DOC) -> None:
         new = old.rstrip("\n") + "\n\n" + text.rstrip("\n") + "\n"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(new.rstrip("\n") + "\n")
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``) and core count, for a benchmark's heading: machines of
+    one kind differ about 2x, so every timing names the processor it was measured on."""
+    import os
+    import platform
+
+    name = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{name}, {os.cpu_count()} cores"
+

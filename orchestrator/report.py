@@ -276,6 +276,8 @@ def _node_row(name: str, n: Mapping[str, Any], tree, metrics: Mapping[str, Any],
     return {"node": name, "stage": n.get("stage"), "block": n.get("block"), "state": n.get("state"),
             "cached": n.get("state") == "cached", "attempts": n.get("attempts"),
             "wall_s": _num(n.get("wall_s")), "key": n.get("key"), "outputs": n.get("outputs"),
+            "peak_rss_gb": _num((n.get("usage") or {}).get("peak_rss_gb")),
+            "peak_gpu_gb": _num((n.get("usage") or {}).get("peak_gpu_gb")),
             "bytes": tree.size if tree is not None else None,
             "files": len(tree.files) if tree is not None else None,
             "start_s": span["start"], "end_s": span["end"],
@@ -952,7 +954,7 @@ def _html_nodes(table: dict) -> list[str]:
     return ["<h2>Nodes</h2>",
             _table(table["nodes"], [("node", "node"), ("stage", "stage"), ("state", "state"), ("attempts", "attempts"),
                                     ("wall_s", "compute s"), ("start_s", "start s"), ("end_s", "end s"),
-                                    ("bytes", "bytes"), ("files", "files"), ("error", "error")], {"bytes": _bytes}),
+                                    ("peak_rss_gb", "peak RSS GB"), ("peak_gpu_gb", "peak GPU GB"), ("bytes", "bytes"), ("files", "files"), ("error", "error")], {"bytes": _bytes}),
             "</body></html>"]
 
 
