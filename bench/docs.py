@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import platform
 import re
 from pathlib import Path
 
@@ -24,9 +26,6 @@ def write_section(heading: str, text: str, path: Path = DOC) -> None:
 def cpu_model() -> str:
     """The CPU's model name (``/proc/cpuinfo``) and core count, for a benchmark's heading: machines of
     one kind differ about 2x, so every timing names the processor it was measured on."""
-    import os
-    import platform
-
     name = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():

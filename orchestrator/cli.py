@@ -14,7 +14,6 @@ import os
 import sys
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 from workers.common import BadInput
 
@@ -227,11 +226,8 @@ def cmd_plan(args) -> int:
     part = partition.Partition.load(folder)
     print(planmod.describe(plan, part.summary()))
     scene = ingest.Scene.load(store.materialize(runs["ingest"].digest))
-    cam = scene.cameras[0]
     print()
-    print(costmodel.report(costmodel.predict(cfg, costmodel.blocks_from_partition(part),
-                                             n_eval_views=len(scene.eval),
-                                             image_size=(cam.width, cam.height), plan=plan)))
+    print(costmodel.report(costmodel.predict_run(cfg, part, scene, plan=plan)))
     return 0
 
 
@@ -262,13 +258,11 @@ def cmd_status(args) -> int:
     nodes = own[-1].get("nodes", {}) if own else {}
     if nodes:  # this config's newest run node by node: measured time and peak memory beside the prediction
         from orchestrator import monitor
-        from orchestrator.dag import State
 
-        rows = {name: SimpleNamespace(state=State(n["state"]), wall_s=n.get("wall_s") or 0.0,
-                                      attempts=n.get("attempts", 0), metrics=n.get("metrics") or {},
-                                      usage=n.get("usage") or {}) for name, n in nodes.items()}
         predicted = node_predictions(cfg, base, store, {name: n.get("outputs") for name, n in nodes.items()})
-        print(monitor.summary(rows, 0.0, predicted).rsplit("\n", 1)[0])
+        print(monitor.node_table([(name, n["state"], n.get("wall_s") or 0.0, n.get("attempts", 0),
+                                   n.get("metrics") or {}, n.get("usage") or {}) for name, n in nodes.items()],
+                                 predicted))
     return 0
 
 
@@ -283,10 +277,7 @@ def node_predictions(cfg, base, store, digests: dict[str, str | None]) -> dict[s
         return {}
     part = partition.Partition.load(store.materialize(digests[planmod.PARTITION]))
     scene = ingest.Scene.load(store.materialize(digests[planmod.INGEST]))
-    cam = scene.cameras[0]
-    pred = costmodel.predict(cfg, costmodel.blocks_from_partition(part), n_eval_views=len(scene.eval),
-                             image_size=(cam.width, cam.height), base=base)
-    return {t.name: (t.seconds, t.host_gb) for t in pred.tasks}
+    return {t.name: (t.seconds, t.host_gb) for t in costmodel.predict_run(cfg, part, scene, base=base).tasks}
 
 
 def cmd_report(args) -> int:

@@ -470,6 +470,14 @@ def predict(cfg, blocks: list[BlockLoad] | None = None, capture: Capture | None 
     return Prediction(stages, tasks, wl.device, notes, warnings, _constants(cfg, wl.big))
 
 
+
+def predict_run(cfg, part, scene, plan=None, base=None) -> Prediction:
+    """The prediction for ``cfg`` from its computed prefix: ``part`` (``workers.partition.Partition``)
+    gives the blocks, ``scene`` (``workers.ingest.Scene``) the held-out views and the image size."""
+    cam = scene.cameras[0]
+    return predict(cfg, blocks_from_partition(part), n_eval_views=len(scene.eval),
+                   image_size=(cam.width, cam.height), plan=plan, base=base)
+
 @dataclass
 class _Workload:
     """What the cost of every node is computed from (predict's first phase): the blocks, the pixels

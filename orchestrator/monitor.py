@@ -193,30 +193,34 @@ def _bar(done: int, total: int, width: int = 20) -> str:
 HEADLINE = ("psnr", "ssim", "lpips", "baked_psnr", "steps", "n_blocks", "n_images", "n_cameras")
 
 
-def summary(runs: dict, wall_s: float, predicted: dict[str, tuple[float, float]] | None = None) -> str:
-    """The end-of-run table: node, state, time, attempts, peak host memory, headline metrics.
-
-    ``predicted`` (node -> (seconds, host GB), the cost model's, ``orchestrator.costmodel``) adds
-    each node's prediction beside its measured time and peak RSS (GB = 1e9 bytes)."""
+def node_table(rows, predicted: dict[str, tuple[float, float]] | None = None) -> str:
+    """One line per node of ``rows`` ((name, state, seconds, attempts, metrics, usage) each): state,
+    time, attempts, headline metrics and the peak host memory measured (``usage["peak_rss_gb"]``, GB
+    = 1e9 bytes); ``predicted`` (node -> (seconds, host GB), ``orchestrator.costmodel``) puts the
+    cost model's prediction beside the measured time and peak RSS."""
     pred = predicted or {}
-    rows = [("node", "state", "time_s", "pred_s", "peak_gb", "pred_gb", "attempts", "metrics")]
-    for name, r in runs.items():
-        m = {k: v for k, v in (r.metrics or {}).items() if isinstance(v, (int, float, str))}
+    out = [("node", "state", "time_s", "pred_s", "peak_gb", "pred_gb", "attempts", "metrics")]
+    for name, state, wall, attempts, metrics, usage in rows:
+        m = {k: v for k, v in (metrics or {}).items() if isinstance(v, (int, float, str))}
         keys = [k for k in HEADLINE if k in m] + [k for k in m if k not in HEADLINE]
         shown = ", ".join(f"{k}={m[k]:.4g}" if isinstance(m[k], float) else f"{k}={m[k]}"
                           for k in keys[:4])
-        peak = (r.usage or {}).get("peak_rss_gb")
         ps, pg = pred.get(name, (None, None))
-        rows.append((name, r.state.value, f"{r.wall_s:.1f}", _num(ps, ".0f"), _num(peak, ".2f"),
-                     _num(pg, ".2f"), str(r.attempts), shown))
-    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in rows]
+        out.append((name, state, f"{wall:.1f}", _num(ps, ".1f"), _num((usage or {}).get("peak_rss_gb"), ".2f"),
+                    _num(pg, ".2f"), str(attempts), shown))
+    widths = [max(len(row[i]) for row in out) for i in range(len(out[0]))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in out)
+
+
+def summary(runs: dict, wall_s: float, predicted: dict[str, tuple[float, float]] | None = None) -> str:
+    """The end-of-run table (:func:`node_table` of the driver's ``NodeRun`` s) and its totals."""
+    table = node_table([(name, r.state.value, r.wall_s, r.attempts, r.metrics, r.usage)
+                        for name, r in runs.items()], predicted)
     computed = sum(r.state.value == "done" for r in runs.values())
     cached = sum(r.state.value == "cached" for r in runs.values())
     failed = sum(r.state.value in ("failed", "cancelled") for r in runs.values())
-    lines.append(f"{len(runs)} nodes: {computed} computed, {cached} cached, {failed} failed; "
-                 f"wall {wall_s:.1f}s")
-    return "\n".join(lines)
+    return (f"{table}\n{len(runs)} nodes: {computed} computed, {cached} cached, {failed} failed; "
+            f"wall {wall_s:.1f}s")
 
 
 def _num(x: float | None, fmt: str) -> str:

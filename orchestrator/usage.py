@@ -63,22 +63,20 @@ class PeakMemory:
         self.host_gb: float = 0.0
         self.gpu_gb: float | None = None
         self.exact = False
-        self._cuda = False
+        self._cuda = None  # the torch module while CUDA is in use (torch is never imported here)
 
     def __enter__(self) -> "PeakMemory":
         self.exact = reset_host_peak()
         torch = sys.modules.get("torch")
-        self._cuda = bool(torch is not None and torch.cuda.is_available())
-        if self._cuda:
+        if torch is not None and torch.cuda.is_available():
+            self._cuda = torch
             torch.cuda.reset_peak_memory_stats()
         return self
 
     def __exit__(self, *exc) -> None:
         self.host_gb = host_peak_bytes() / GB
-        if self._cuda:
-            import torch
-
-            self.gpu_gb = torch.cuda.max_memory_allocated() / GB
+        if self._cuda is not None:
+            self.gpu_gb = self._cuda.cuda.max_memory_allocated() / GB
 
     def as_dict(self) -> dict:
         """What the run record and the action record keep (``usage``)."""

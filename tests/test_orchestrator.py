@@ -33,7 +33,7 @@ def run_inline(cfg_path, run_id):
     cfg, base = config.load(cfg_path)
     store = Store(cfg.store.url)
     plan = planmod.build(cfg, base)
-    store.begin_run(run_id)
+    store.begin_run(run_id, {"config": str(cfg_path), "name": cfg.name})  # as ``run`` records it
     driver = Driver(plan, store, lambda node, folder: planmod.expand(cfg, plan, node, folder),
                     run_id, use_ray=False)
     runs = driver.run()
@@ -51,7 +51,7 @@ def computed(runs):
 
 
 @pytest.mark.slow
-def test_rerun_hits_cache_and_recipe_change_recomputes_only_dependents(tmp_path):
+def test_rerun_hits_cache_and_recipe_change_recomputes_only_dependents(tmp_path, capsys):
     path = tiny_config(tmp_path)
     first, store = run_inline(path, "r1")
     assert set(first) == {"synth", "ingest", "partition", "train_block[L0_0_0]",
@@ -81,6 +81,16 @@ def test_rerun_hits_cache_and_recipe_change_recomputes_only_dependents(tmp_path)
     assert {n: r.usage for n, r in second.items()} == {n: r.usage for n, r in first.items()}
     rec2 = next(r for r in store.list_runs() if r["run_id"] == "r2")
     assert rec2["nodes"]["refine"]["usage"] == first["refine"].usage
+    # status shows the newest run node by node: measured peak RSS beside the cost model's prediction
+    from orchestrator import cli
+
+    capsys.readouterr()
+    assert cli.main(["status", str(path)]) == 0
+    rows = {line.split()[0]: line.split() for line in capsys.readouterr().out.splitlines() if line.startswith("train_block[")}
+    assert set(rows) == {"train_block[L0_0_0]", "train_block[L0_1_0]"}
+    for name, cols in rows.items():
+        assert cols[1] == "cached" and float(cols[3]) >= 0 and float(cols[5]) > 0  # pred_s, pred_gb: numbers, not "-"
+        assert float(cols[4]) == pytest.approx(first[name].usage["peak_rss_gb"], abs=0.005)  # peak_gb
     # A bake setting reruns the bakes; the package reruns only if a baked artifact changed
     # (content addressing cuts off downstream work when a new recipe gives the same bytes).
     path = tiny_config(tmp_path, bake={"alpha_threshold": 0.02, "plane_dilation": 3})

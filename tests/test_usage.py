@@ -45,5 +45,5 @@ def test_end_table_shows_measured_beside_predicted():
     text = monitor.summary(runs, 302.0, {"train_block[L0_0_0]": (250.0, 2.5)})
     head, row, cached = text.splitlines()[:3]
     assert head.split()[:6] == ["node", "state", "time_s", "pred_s", "peak_gb", "pred_gb"]
-    assert row.split()[:6] == ["train_block[L0_0_0]", "done", "301.5", "250", "1.23", "2.50"]
+    assert row.split()[:6] == ["train_block[L0_0_0]", "done", "301.5", "250.0", "1.23", "2.50"]
     assert cached.split()[:6] == ["package", "cached", "0.0", "-", "-", "-"]
