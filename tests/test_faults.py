@@ -33,7 +33,9 @@ from orchestrator.store import Store
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
 TINY = Path(__file__).parent / "configs" / "tiny.yaml"
-STEPS, CKPT_EVERY = 150, 10
+# long enough that a poll of the dashboard (a second or more on a loaded 2-core machine) finds
+# tasks mid training on both nodes: at 150 steps a block trained in 2.6 s and the poll missed it
+STEPS, CKPT_EVERY = 900, 30
 
 
 def free_port() -> int:
