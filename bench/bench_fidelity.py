@@ -108,7 +108,8 @@ def score_view(scene, blocks, cut, k: int, near: NearBounds, tally: Tally) -> No
         raise SystemExit(f"{cam.name}: no depth map (this benchmark needs a procedural scene)")
     v = make_view(scene, k, 1.0, near)
     gt = v.image.reshape(-1, 3)
-    out = composite(cut, v.o, v.d, v.near, 1.0, "mixture", chunk=8192)
+    vo, vd = v.rays()
+    out = composite(cut, vo, vd, v.near, 1.0, "mixture", chunk=8192)
     o, d_z = cam.rays(1.0, normalize=False)  # z_cam = 1: t is the z-depth
     z = depth.reshape(-1)
     hit = np.isfinite(z)
@@ -125,14 +126,14 @@ def score_view(scene, blocks, cut, k: int, near: NearBounds, tally: Tally) -> No
             continue
         r = torch.from_numpy(rows)
         m = pb.model
-        alone = m.render_rays(pb.to_local(v.o[r]), v.d[r].float(), background=1.0, early_stop=0.0,
+        alone = m.render_rays(pb.to_local(vo[r]), vd[r].float(), background=1.0, early_stop=0.0,
                               t_min=v.near * pb.scale)
         oracle[r] = alone["rgb"].clamp(0, 1)
-        owned_only[r] = composite([pb], v.o[r], v.d[r], v.near, 1.0, "mixture", chunk=8192)["rgb"].clamp(0, 1)
+        owned_only[r] = composite([pb], vo[r], vd[r], v.near, 1.0, "mixture", chunk=8192)["rgb"].clamp(0, 1)
         smp, w = alone["samples"], alone["weights"]
         t_mid = (0.5 * (smp.t0 + smp.t1)).double() / pb.scale
         rel = t_mid / torch.from_numpy(t_true[rows])[smp.ray_indices]
-        z_mid = v.o[r][smp.ray_indices, 2] + t_mid * v.d[r][smp.ray_indices, 2]
+        z_mid = vo[r][smp.ray_indices, 2] + t_mid * vd[r][smp.ray_indices, 2]
         behind = rel > 1.1
         tally.w += [float(w[rel < 0.9].sum()), float(w[(rel >= 0.9) & (rel <= 1.1)].sum()),
                     float(w[behind].sum()), float(w[behind & (z_mid < ground - 1.0)].sum()), len(rows)]

@@ -178,7 +178,7 @@ def constant_colour_psnr(scene: Path, part: Path, blocks: list[str], recipe: dic
     for b in blocks:
         rec = parse(train_block.Recipe, {**recipe, "block": b}, "train")
         _, rays, evals, _, _ = train_block.load_block(scene, part, b, rec, log=lambda s: None)
-        mean = rays.rgb.mean(0)
+        mean = rays.pixels.rgb8.float().mean(0) / 255.0
         for v in evals:
             se += float(((v.image[v.mask] - mean) ** 2).sum())
             n += int(v.mask.sum()) * 3

@@ -84,8 +84,10 @@ def _blur(x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
 
 
 def ssim(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor | None = None,
-         window: int = 11, sigma: float = 1.5, k1: float = 0.01, k2: float = 0.03) -> float:
-    """Mean SSIM of two (H, W, 3) images in [0, 1] (float64 internally)."""
+         window: int = 11, sigma: float = 1.5, k1: float = 0.01, k2: float = 0.03, band: int = 64) -> float:
+    """Mean SSIM of two (H, W, 3) images in [0, 1] (float64 internally), computed in bands of
+    ``band`` output rows (each with its window - 1 rows of halo), so the temporaries are
+    O(band x W), not O(H x W): a 640x480 image took 110 MB of them at once."""
     p = pred.detach().double()
     t = gt.detach().double()
     if mask is not None:
@@ -102,16 +104,26 @@ def ssim(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor | None = None,
         mode = "reflect" if min(h, w) > k else "replicate"
         x = F.pad(x, (k, k, k, k), mode=mode)
         y = F.pad(y, (k, k, k, k), mode=mode)
-    c1, c2 = k1 ** 2, k2 ** 2
+    rows = x.shape[2] - window + 1
+    total, count = 0.0, 0
+    for r0 in range(0, rows, band):
+        sl = slice(r0, min(r0 + band, rows) + window - 1)
+        smap = _ssim_map(x[:, :, sl], y[:, :, sl], g, k1 ** 2, k2 ** 2)
+        if mask is not None:
+            smap = smap[mask.bool()[r0:r0 + smap.shape[0]]]
+        total += float(smap.sum())
+        count += smap.numel()
+    return total / count
+
+
+def _ssim_map(x: torch.Tensor, y: torch.Tensor, g: torch.Tensor, c1: float, c2: float) -> torch.Tensor:
+    """(H', W') channel-mean SSIM map of (1, C, H, W) images over the valid windows."""
     mu_x, mu_y = _blur(x, g), _blur(y, g)
     sxx = _blur(x * x, g) - mu_x ** 2
     syy = _blur(y * y, g) - mu_y ** 2
     sxy = _blur(x * y, g) - mu_x * mu_y
     smap = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x ** 2 + mu_y ** 2 + c1) * (sxx + syy + c2))
-    smap = smap.mean(1)[0]  # (H', W'), channel mean
-    if mask is not None:
-        return float(smap[mask.bool()].mean())
-    return float(smap.mean())
+    return smap.mean(1)[0]
 
 
 # ----------------------------------------------------------------------------------------- LPIPS

@@ -93,7 +93,7 @@ CANDIDATE_SAMPLES_FRACTION = _TOY_CANDIDATES_PER_RAY / 512
 #: grows like the inverse cell size, sqrt(n_blocks / 4).
 RAY_MULTIPLICITY_2X2 = 1.93
 
-BYTES_PER_RAY = 44           # float32 origin (3), direction (3), rgb (3), sparse depth, near bound
+PIXEL_BYTES = 7              # workers.rays.PixelRays: int32 pixel index, uint8 RGB (rays built per batch)
 CUDA_CONTEXT_GB = 1.5        # CUDA context + torch allocator slack (typical for torch 2.x)
 HOST_RUNTIME_GB = 3.0        # python, torch, ray worker, image decode buffers
 ALLOCATOR_FACTOR = 1.2       # caching allocator fragmentation over the live-tensor sum
@@ -106,7 +106,6 @@ PRISM_TEST_S = 0.22e-6       # partition: one pixel ray against one block prism,
                              # measured: toycity 2x2 (+1 coarse block) over 0.92 MP in 1.0 s
 EVAL_PIXELS_FRACTION = 0.25  # share of an eval view's pixels that belong to the block
 
-REFINE_RAY_BYTES = 68        # workers.rays.RaySet: float64 origin + direction, float32 rgb, float64 near
 SYNTH_S_PER_RAY = 15e-6      # the procedural city's ray caster: toycity (48 x 160x120, 2x2
                              # supersampling) took 55.1 s
 MACROBLOCK_FRACTION_AT_64 = 0.23  # occupied 8^3 macroblocks at S = 64: measured on the toycity
@@ -362,10 +361,10 @@ def train_cost(r, res, n_rays: float, n_eval_views: int, width: int, height: int
     act = (n_samples + r.sparsity_points) * activation_bytes_per_sample(r) * ALLOCATOR_FACTOR
     transient = n_samples * transient_bytes_per_sample(r)
     occ = r.occupancy_resolution**3 * 9.0  # float32 density, float32 step, bool
-    rays = n_rays * BYTES_PER_RAY
-    work = state + rays + act + transient + occ
+    rays = n_rays * PIXEL_BYTES  # on the host: a batch's rays are built there and moved
+    work = state + act + transient + occ
     dev = _dev(work, u.gpu)
-    host = rays + 12.0 * P + HOST_RUNTIME_GB * GB + (0.0 if u.gpu else work - rays)
+    host = rays + 12.0 * P + HOST_RUNTIME_GB * GB + (0.0 if u.gpu else work)
     train_s = r.steps * r.rays_per_batch * u.ray_fb()
     n_evals = (r.steps // r.eval_every if r.eval_every else 0) + 1
     views = min(n_eval_views, r.eval_max_views) if r.eval_max_views else n_eval_views
@@ -396,15 +395,15 @@ def distill_cost(cfg, res, block: BlockLoad, n_children: int) -> dict[str, float
     act = (lr.rays_per_batch * u.kept + pts) * activation_bytes_per_sample(r) * ALLOCATOR_FACTOR
     pool = min(lr.target_pool, block.n_rays) * 44.0  # cached targets: rgb, diffuse, features, opacity
     work = 16.0 * P + n_children * 4.0 * P + act + pool + lr.rays_per_batch * u.kept * transient_bytes_per_sample(r)
-    # the coarse block's rays stay on the host (a workers.rays.RaySet, 68 bytes a ray); batches move
-    host = block.n_rays * REFINE_RAY_BYTES + (n_children + 3) * 4.0 * P + HOST_RUNTIME_GB * GB
+    # the coarse block's pixels stay on the host (workers.rays.PixelRays, 7 bytes each); batches move
+    host = block.n_rays * PIXEL_BYTES + (n_children + 3) * 4.0 * P + HOST_RUNTIME_GB * GB
     return {"seconds": pool_s + lr.steps * step_s + ckpt_s + setup_s, "device_bytes": _dev(work, u.gpu) if u.gpu
-            else 0.0, "host_bytes": host + (0.0 if u.gpu else work), "rays_host": block.n_rays * REFINE_RAY_BYTES}
+            else 0.0, "host_bytes": host + (0.0 if u.gpu else work), "rays_host": block.n_rays * PIXEL_BYTES}
 
 
 def refine_cost(cfg, res, blocks: list[BlockLoad], train_pixels: float, n_levels: int) -> dict[str, float]:
     """The joint refinement (workers/refine.py): every submodel and its Adam state on one device,
-    the union of the level-0 rays on the host (float64 origins and directions: 68 bytes a ray)."""
+    the union of the level-0 training pixels on the host (workers.rays.PixelRays: 7 bytes each)."""
     r, rr = cfg.train, cfg.refine
     u = _Unit(r, res)
     P = n_parameters(r)
@@ -416,7 +415,7 @@ def refine_cost(cfg, res, blocks: list[BlockLoad], train_pixels: float, n_levels
     n_ckpt = rr.steps // rr.ckpt_every if rr.ckpt_every else 0
     ckpt_s = n_ckpt * 12.0 * P * len(blocks) / STORE_BYTES_PER_S
     setup_s = train_pixels / SETUP_RAYS_PER_S + len(blocks) * 4.0 * P / STORE_BYTES_PER_S
-    rays_host = train_pixels * REFINE_RAY_BYTES
+    rays_host = train_pixels * PIXEL_BYTES
     return {"seconds": phase1 + phase2 + ckpt_s + setup_s,
             "device_bytes": _dev(state + act, u.gpu) if u.gpu else 0.0,
             "host_bytes": rays_host + 12.0 * P * len(blocks) + HOST_RUNTIME_GB * GB + (0 if u.gpu else state + act),

@@ -428,10 +428,8 @@ def render_work_precision(submodel: Path, scene: Path, partition: Path, samples:
     _, _, evals, _, _ = load_block(Path(scene), Path(partition), meta["block"], recipe, log=lambda s: None)
     if not evals:
         return []
-    o = torch.cat([v.origins for v in evals])
-    d = torch.cat([v.dirs for v in evals])
+    o, d, tmin = (torch.cat(x) for x in zip(*(v.local_rays() for v in evals)))
     gt = torch.cat([v.image[v.mask] for v in evals])
-    tmin = torch.cat([torch.full((len(v.origins),), float(v.t_min)) for v in evals])
     if len(o) > max_rays:
         idx = torch.linspace(0, len(o) - 1, max_rays).round().long()
         o, d, gt, tmin = o[idx], d[idx], gt[idx], tmin[idx]

@@ -540,12 +540,19 @@ def test_campus_prediction(prediction):
     # the graph's later stages hold every submodel (refine) or a whole level's rays (coarse
     # distillation): at paper scale the model says they outgrow one task's memory
     assert any(w.startswith("refine: predicted") and "GPU memory" in w for w in p.warnings)
-    # lattice simulation at paper batch size would not fit one 80 GB GPU either
+    # a task's device memory follows its recipe, not the photos: the pixels stay on the host
+    # (7 bytes each) and only a batch's rays move; 4x the photos adds host memory only
     import dataclasses
 
     cfg, _ = config.load(CAMPUS)
+    cap = costmodel.capture_for(cfg)
+    more = costmodel.predict(cfg, capture=dataclasses.replace(cap, width=2 * cap.width, height=2 * cap.height))
+    assert more.stage("train_block").gpu_gb == pytest.approx(train.gpu_gb)
+    assert more.stage("train_block").host_gb > train.host_gb
+    # lattice simulation (8x/4x encoder cost) at paper batch size: larger, and still one 80 GB GPU
     lat = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, simulate_lattice=True))
-    assert any(w.startswith("train_block: predicted") for w in costmodel.predict(lat).warnings)
+    lat_train = costmodel.predict(lat).stage("train_block")
+    assert train.gpu_gb < lat_train.gpu_gb <= costmodel.GPU_MEMORY_GB
 
 
 def test_plan_campus_without_the_dataset(tmp_path):

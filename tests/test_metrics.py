@@ -43,6 +43,18 @@ def test_one_psnr_floor():
     assert metrics.psnr_np(a, a + 1.0) == metrics.mse_to_psnr(0.75 ** 2)  # clipped to [0, 1] first
 
 
+def test_ssim_in_bands_is_the_whole_image_ssim():
+    g = torch.Generator().manual_seed(0)
+    a = torch.rand(150, 200, 3, generator=g)
+    b = (a + 0.1 * torch.rand(150, 200, 3, generator=g)).clamp(0, 1)
+    m = torch.rand(150, 200, generator=g) > 0.3
+    for mask in (None, m):
+        whole = metrics.ssim(a, b, mask, band=10_000)
+        assert 0.9 < whole < 1.0
+        for band in (1, 7, 64):
+            assert abs(metrics.ssim(a, b, mask, band=band) - whole) < 1e-12
+
+
 def test_ssim_identity_noise_and_mask():
     a = _image()
     g = torch.Generator().manual_seed(1)

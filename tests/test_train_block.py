@@ -174,6 +174,53 @@ def test_submodel_artifact_and_api(tiny_city, tmp_path, one_thread):
     assert model.meta["block"] == "L0_0_0"
 
 
+def test_pixel_rays_are_the_cameras_rays_at_the_masked_pixels(tiny_city):
+    """Rays on demand (workers.rays.PixelRays) give what Camera.rays and the photo give at the
+    block's masked pixels, in 7 bytes a pixel."""
+    from workers.ingest import Scene
+
+    scene = Scene.load(tiny_city["scene"])
+    _, block, info = tb.find_block(tiny_city["partition"], "L0_0_0")
+    bm = rays.BlockMasks(tiny_city["partition"], "L0_0_0")
+    masks = {k: bm.get(k, scene.cameras[k]) for k in info.cameras}
+    px = rays.PixelRays.from_masks(scene, info.cameras, masks.get, lambda k: 0.5 + k)
+    assert len(px) == sum(int(m.sum()) for m in masks.values()) > 0
+    per_pixel = px.pix.element_size() + px.rgb8.shape[1] * px.rgb8.element_size()
+    assert per_pixel == 7 and len(px.starts) == len(px.cams) + 1
+    rs = px.take(torch.arange(len(px)))
+    o_ref, d_ref, c_ref, n_ref = [], [], [], []
+    for k in info.cameras:
+        cam, m = scene.cameras[k], masks[k]
+        o, d = cam.rays()
+        o_ref.append(o[m]), d_ref.append(d[m]), c_ref.append(cam.load_image()[m]), n_ref.append(np.full(m.sum(), 0.5 + k))
+    assert torch.equal(rs.o, torch.from_numpy(np.concatenate(o_ref)))
+    np.testing.assert_allclose(rs.d.numpy(), np.concatenate(d_ref), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(rs.rgb.numpy(), np.concatenate(c_ref), rtol=0, atol=1e-7)
+    assert torch.equal(rs.near, torch.from_numpy(np.concatenate(n_ref)))
+    # a random draw is the same rays as the whole set indexed
+    idx = torch.randint(0, len(px), (100,), generator=torch.Generator().manual_seed(0))
+    sub = px.take(idx)
+    assert torch.equal(sub.o, rs.o[idx]) and torch.equal(sub.d, rs.d[idx]) and torch.equal(sub.rgb, rs.rgb[idx])
+
+
+def test_a_batch_is_the_block_local_ray_with_its_depth_target(tiny_city):
+    rec = _recipe()
+    info, rs_, evals, pts, ground = tb.load_block(tiny_city["scene"], tiny_city["partition"], rec.block, rec,
+                                                  log=lambda s: None)
+    assert len(rs_.depth_idx) > 0 and bool(torch.all(rs_.depth_idx[1:] > rs_.depth_idx[:-1]))
+    idx = torch.cat([rs_.depth_idx[:5], torch.tensor([0, len(rs_) - 1])])
+    b = rs_.batch(idx)
+    world = rs_.pixels.take(idx)
+    np.testing.assert_allclose(b.origins.numpy(), ((world.o.numpy() - info.center) * info.scale), atol=1e-6)
+    np.testing.assert_allclose(b.dirs.norm(dim=-1).numpy(), 1.0, atol=1e-6)
+    assert torch.equal(b.depth_s[:5], rs_.depth_s[:5])
+    has = set(rs_.depth_idx.tolist())
+    for j, k in enumerate(idx[5:].tolist()):
+        assert (k in has) == bool(torch.isfinite(b.depth_s[5 + j]))
+    o, d, t_min = evals[0].local_rays()
+    assert o.shape == d.shape == (int(evals[0].mask.sum()), 3) and (t_min > 0).all()
+
+
 def test_sparse_depth_targets_visibility():
     class Cam:
         width, height, fx, fy, cx, cy = 8, 8, 8.0, 8.0, 4.0, 4.0

@@ -70,7 +70,7 @@ import torch
 
 from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
                             describe, doc, empty_output, load_recipe, need, read_json, to_dict)
-from workers.rays import BlockMasks, NearBounds, evaluate_cut, load_rays, make_view, viewer_scale
+from workers.rays import BlockMasks, NearBounds, PixelRays, evaluate_cut, make_view, viewer_scale
 from workers.submodel import (Log, configure, freeze, inputs_digest, level_schedule, load_block_model,
                               load_checkpoint, lr_schedule, mlp_meta, parse_models, partition_keys, placed,
                               save_checkpoint, submodel_folder, write_submodel)
@@ -292,13 +292,12 @@ class Distiller:
         # data: the coarse block's training rays, near bounds as train_block
         self.near = NearBounds(self.scene)
         block_masks = BlockMasks(inputs["partition"], b.id)
-        masks = {k: block_masks.get(k, self.scene.cameras[k]) for k in b.cameras}
-        self.rays = load_rays(self.scene, list(b.cameras), masks, self.near)
+        self.rays = PixelRays.from_masks(self.scene, list(b.cameras), lambda k: block_masks.get(k, self.scene.cameras[k]),
+                                         self.near)
         if len(self.rays) == 0:
             raise BadInput(f"{Path(inputs['partition']) / 'masks' / (b.id + '.npz')}: block {b.id!r} has no "
                            "training pixels")
         self.slab = (float(b.z_range[0]), float(b.z_range[1]))
-        self.inside = inside_mask(self.rays.o, self.rays.d, self.rays.near, b.owned, *self.slab)
         # held-out views: the block's mask & rays inside its cell; full resolution and the viewer's
         ev = list(b.eval_cameras)
         if recipe.eval_max_views:
@@ -306,13 +305,15 @@ class Distiller:
         self.views, self.lod_views, self.lod_scales = [], [], []
         for k in ev:
             full = make_view(self.scene, k, 1.0, self.near, block_masks.get(k, self.scene.cameras[k]))
-            full.mask &= inside_mask(full.o, full.d, torch.full((full.o.shape[0],), full.near, dtype=torch.float64),
+            fo, fd = full.rays()
+            full.mask &= inside_mask(fo, fd, torch.full((fo.shape[0],), full.near, dtype=torch.float64),
                                      b.owned, *self.slab).view(full.mask.shape)
             self.views.append(full)
             if recipe.eval_lod:
                 s, self.handover = viewer_scale(self.scene.cameras[k], [b], {b.id: self.student})
                 v = make_view(self.scene, k, s, self.near)
-                v.mask = inside_mask(v.o, v.d, torch.full((v.o.shape[0],), v.near, dtype=torch.float64), b.owned,
+                vo, vd = v.rays()
+                v.mask = inside_mask(vo, vd, torch.full((vo.shape[0],), v.near, dtype=torch.float64), b.owned,
                                      *self.slab).view(v.image.shape[:2])
                 self.lod_views.append(v)
                 self.lod_scales.append(round(s, 4))
@@ -329,6 +330,16 @@ class Distiller:
     def level_fraction(self, step: int) -> float:
         r = self.recipe
         return level_schedule(step, r.steps, r.coarse_to_fine)
+
+    def inside_count(self, chunk: int = 1 << 16) -> int:
+        """How many training rays lie inside the block's prism (the photo loss's), a chunk at a time."""
+        from citymath.composite import inside_mask
+
+        n = 0
+        for s in range(0, len(self.rays), chunk):
+            rs = self.rays.take(torch.arange(s, min(s + chunk, len(self.rays))))
+            n += int(inside_mask(rs.o, rs.d, rs.near, self.block.owned, *self.slab).sum())
+        return n
 
     # -- teacher targets
     @torch.no_grad()
@@ -354,7 +365,7 @@ class Distiller:
     # -- one step
     def train_step(self) -> dict:
         from citymath import losses
-        from citymath.composite import composite
+        from citymath.composite import composite, inside_mask
 
         r = self.recipe
         m = self.student
@@ -390,7 +401,7 @@ class Distiller:
         loss = (r.rgb_weight * parts["rgb"] + r.diffuse_weight * parts["diffuse"]
                 + r.feature_weight * parts["features"] + r.opacity_weight * parts["opacity"])
         if r.photo_weight > 0:
-            ins = self.inside[idx].to(dev)
+            ins = inside_mask(rs.o, rs.d, rs.near, self.block.owned, *self.slab).to(dev)
             if bool(ins.any()):
                 parts["photo"] = losses.charbonnier(out["rgb"][ins], rs.rgb.to(dev)[ins], eps)
                 loss = loss + r.photo_weight * parts["photo"]
@@ -520,7 +531,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
         logw({"event": "resumed", "from_step": resumed})
     else:
         logw({"event": "start", "block": b.id, "level": b.level, "children": list(b.children), "rays": len(D.rays),
-              "inside_rays": int(D.inside.sum()), "target_pool": 0 if D.pool is None else len(D.pool["idx"]),
+              "inside_rays": D.inside_count(), "target_pool": 0 if D.pool is None else len(D.pool["idx"]),
               "eval_views": len(D.views), "lod_scales": D.lod_scales,
               "handover_distance_at_view_focal": getattr(D, "handover", None), "threads": threads, "device": str(device),
               "setup_s": round(setup_s, 3), "prior_s": round(D.prior_s, 3),

@@ -6,8 +6,10 @@
 - :func:`sparse_depth_targets`: per pixel the distance of the visible sparse point there, and the
   camera's near bound (0.8 x the distance of the nearest one: no floaters in front of the lens);
   :class:`NearBounds` caches the near bound of each camera in the world frame;
-- :func:`masked_rays` and :func:`load_rays`: rays, photo colours and near bounds of masked pixels;
-- :class:`View`, :func:`make_view`: a held-out view at some image scale; :func:`evaluate_cut`: PSNR,
+- :class:`PixelRays`: the masked pixels of some cameras in 7 bytes each (pixel
+  index, 8-bit colour; a camera's pixels contiguous); a batch's float64 rays, colours and near bounds are built when
+  drawn (:class:`RaySet`), so no stage holds a float64 ray per pixel;
+- :class:`View`, :func:`make_view`: a held-out view at some image scale (its rays built when asked); :func:`evaluate_cut`: PSNR,
   SSIM and the seam PSNR of a cut of blocks on views; :func:`viewer_scale`: the image scale at which
   the viewer would use a level (docs/design.md §7.2, §7.3).
 
@@ -127,17 +129,6 @@ class NearBounds:
         return self._cache[k]
 
 
-def masked_rays(cam, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """World origins and unit directions (float64) and photo colours of the pixels of ``mask``
-    (bool HxW); BadInput naming the photo when its size is not the camera's."""
-    img = cam.load_image()
-    if img.shape[:2] != (cam.height, cam.width):
-        raise BadInput(f"{cam.image_path()}: image is {img.shape[1]}x{img.shape[0]}, expected "
-                       f"{cam.width}x{cam.height}")
-    o, d = cam.rays()
-    return o[mask], d[mask], img[mask]
-
-
 @dataclass
 class RaySet:
     """World rays (float64 origins and unit directions), their photo colours and near bounds."""
@@ -154,23 +145,78 @@ class RaySet:
         return RaySet(self.o[idx], self.d[idx], self.rgb[idx], self.near[idx])
 
 
-def load_rays(scene, cameras: list[int], masks: dict[int, np.ndarray], near: NearBounds) -> RaySet:
-    """Rays of ``cameras`` at the pixels of ``masks[k]`` (bool HxW)."""
-    o_all, d_all, c_all, n_all = [], [], [], []
-    for k in cameras:
-        m = masks.get(k)
-        if m is None or not m.any():
-            continue
-        o, d, rgb = masked_rays(scene.cameras[k], m)
-        o_all.append(o)
-        d_all.append(d)
-        c_all.append(rgb)
-        n_all.append(np.full(int(m.sum()), near(k)))
-    if not o_all:
-        return RaySet(torch.zeros(0, 3, dtype=torch.float64), torch.zeros(0, 3, dtype=torch.float64),
-                      torch.zeros(0, 3), torch.zeros(0, dtype=torch.float64))
-    return RaySet(torch.from_numpy(np.concatenate(o_all)), torch.from_numpy(np.concatenate(d_all)),
-                  torch.from_numpy(np.concatenate(c_all)).float(), torch.from_numpy(np.concatenate(n_all)))
+class PixelRays:
+    """Training pixels of some cameras, held compactly; their rays are built per batch.
+
+    Per pixel 7 bytes: its index in its camera's image (int32, row major) and its photo colour
+    (uint8 RGB, the 8-bit photo's own values); the pixels of a camera are contiguous (``starts``).
+    Per camera: intrinsics, float64 pose and near bound. The float64 origin and unit direction of a
+    pixel exist only for the batch that draws it (:meth:`take`), as :meth:`Camera.rays` gives them
+    (same pixel centre and formula, up to the last bit of the rotation's sum), so a stage's memory
+    grows with its batch, not with the photos (a float64 RaySet held 68 bytes a pixel)."""
+
+    def __init__(self, cams: list, starts: torch.Tensor, pix: torch.Tensor, rgb8: torch.Tensor, near):
+        self.cams = list(cams)
+        self.starts, self.pix, self.rgb8 = starts, pix, rgb8
+        self.near = torch.as_tensor(np.asarray(near, dtype=np.float64).reshape(len(self.cams)))
+        self.width = torch.tensor([c.width for c in self.cams], dtype=torch.int64)
+        self.intr = torch.tensor([[c.fx, c.fy, c.cx, c.cy] for c in self.cams], dtype=torch.float64).reshape(-1, 4)
+        self.pose = torch.tensor(np.array([np.asarray(c.c2w, dtype=np.float64) for c in self.cams]).reshape(-1, 3, 4))
+
+    def __len__(self) -> int:
+        return int(self.pix.shape[0])
+
+    @classmethod
+    def from_masks(cls, scene, cameras: list[int], mask, near) -> "PixelRays":
+        """The pixels of ``mask(k)`` (bool HxW, or None: no pixel) of the scene's ``cameras``;
+        ``near(k)`` each camera's near bound. One mask and one photo at a time, into storage sized
+        up front (a mask is asked for twice: to count, then to fill)."""
+        counts = {k: int(np.count_nonzero(m)) for k in cameras if (m := mask(k)) is not None}
+        ks = [k for k in cameras if counts.get(k)]
+        counts = [counts[k] for k in ks]
+        starts = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)])
+        pix = np.empty(int(starts[-1]), dtype=np.int32)
+        rgb8 = np.empty((int(starts[-1]), 3), dtype=np.uint8)
+        for a, k in enumerate(ks):
+            flat = np.flatnonzero(mask(k).reshape(-1))
+            pix[starts[a]:starts[a + 1]] = flat
+            rgb8[starts[a]:starts[a + 1]] = photo_u8(scene.cameras[k]).reshape(-1, 3)[flat]
+        return cls([scene.cameras[k] for k in ks], torch.from_numpy(starts), torch.from_numpy(pix),
+                   torch.from_numpy(rgb8), [near(k) for k in ks])
+
+    def camera_of(self, idx: torch.Tensor) -> torch.Tensor:
+        """Slot (index into ``cams``) of the camera of each pixel index."""
+        return torch.searchsorted(self.starts, idx, right=True) - 1
+
+    def take(self, idx: torch.Tensor) -> RaySet:
+        """The world rays (float64 origins, unit directions), colours and near bounds of ``idx``."""
+        idx = idx.long()
+        c = self.camera_of(idx)
+        pix = self.pix[idx].long()
+        w = self.width[c]
+        u = (pix % w).double() + 0.5
+        v = torch.div(pix, w, rounding_mode="floor").double() + 0.5
+        fx, fy, cx, cy = self.intr[c].unbind(-1)
+        d = pixel_directions((u - cx) / fx, (v - cy) / fy, self.pose[c, :, :3])
+        o = self.pose[c, :, 3]
+        return RaySet(o, d, self.rgb8[idx].float() / 255.0, self.near[c])
+
+
+def pixel_directions(xc: torch.Tensor, yc: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+    """Unit world directions R (xc, yc, 1) / |.| of pixels at normalized camera coordinates
+    (xc, yc), R (N, 3, 3) float64: elementwise sums (no BLAS: the same bits on every CPU)."""
+    d = xc[:, None] * R[:, :, 0] + yc[:, None] * R[:, :, 1] + R[:, :, 2]
+    return d / torch.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])[:, None]
+
+
+def photo_u8(cam) -> np.ndarray:
+    """(H, W, 3) uint8 photo of ``cam`` at full resolution (the 8-bit file's values; deeper files
+    rounded to 8 bits); BadInput naming the photo when its size is not the camera's."""
+    img = cam.load_image()
+    if img.shape[:2] != (cam.height, cam.width):
+        raise BadInput(f"{cam.image_path()}: image is {img.shape[1]}x{img.shape[0]}, expected "
+                       f"{cam.width}x{cam.height}")
+    return np.round(img * 255.0).astype(np.uint8)
 
 
 # ------------------------------------------------------------------------------- held-out views
@@ -178,25 +224,27 @@ def load_rays(scene, cameras: list[int], masks: dict[int, np.ndarray], near: Nea
 
 @dataclass
 class View:
-    """One held-out view at some image scale: photo, world rays of every pixel, near bound."""
+    """One held-out view at some image scale: photo, near bound; its world rays on demand."""
 
     name: str
     camera: int
     scale: float
     image: torch.Tensor  # (H, W, 3)
-    o: torch.Tensor  # (H*W, 3) float64
-    d: torch.Tensor
+    cam: object  # the scene's Camera
     near: float
     mask: torch.Tensor | None = None  # (H, W) bool: pixels that count (None: all)
+
+    def rays(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(H*W, 3) float64 world origins and unit directions, built when asked (not held)."""
+        o, d = self.cam.rays(self.scale)
+        return torch.from_numpy(o.reshape(-1, 3)), torch.from_numpy(d.reshape(-1, 3))
 
 
 def make_view(scene, k: int, scale: float, near: NearBounds, mask: np.ndarray | None = None) -> View:
     cam = scene.cameras[k]
     img = cam.load_image(scale)
-    o, d = cam.rays(scale)
     h, w = img.shape[:2]
-    return View(cam.name, k, float(scale), torch.from_numpy(np.ascontiguousarray(img)).float(),
-                torch.from_numpy(o.reshape(-1, 3)), torch.from_numpy(d.reshape(-1, 3)), near(k),
+    return View(cam.name, k, float(scale), torch.from_numpy(np.ascontiguousarray(img)).float(), cam, near(k),
                 None if mask is None else torch.from_numpy(mask.reshape(h, w)))
 
 
@@ -243,7 +291,8 @@ def evaluate_cut(cut, views: list[View], mlp, early_stop: float = 1e-4, seam_box
     n_px = 0
     for i, v in enumerate(views):
         h, w = v.image.shape[:2]
-        out = composite(cut, v.o.to(device), v.d.to(device), v.near, 1.0, mlp, early_stop=early_stop, chunk=chunk)
+        vo, vd = v.rays()
+        out = composite(cut, vo.to(device), vd.to(device), v.near, 1.0, mlp, early_stop=early_stop, chunk=chunk)
         pred = out["rgb"].clamp(0, 1).cpu().view(h, w, 3)
         if preds is not None:
             preds.append(pred)
@@ -258,7 +307,7 @@ def evaluate_cut(cut, views: list[View], mlp, early_stop: float = 1e-4, seam_box
         n += 3.0 * float(m.sum())
         n_px += int(m.sum())
         if seam_boxes is not None:
-            sm = seam_mask(v.o, v.d, torch.full((h * w,), v.near, dtype=torch.float64), seam_boxes,
+            sm = seam_mask(vo, vd, torch.full((h * w,), v.near, dtype=torch.float64), seam_boxes,
                            slab[0], slab[1]).view(h, w) & m
             se_seam += float(err[sm].sum())
             n_seam += 3.0 * float(sm.sum())

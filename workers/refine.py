@@ -70,12 +70,13 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
                             describe, doc, empty_output, load_recipe, need, read_json, save_tensors, to_dict,
                             write_json)
-from workers.rays import BlockMasks, NearBounds, View, evaluate_cut, load_rays, make_view, viewer_scale, z_slab
+from workers.rays import BlockMasks, NearBounds, PixelRays, View, evaluate_cut, make_view, viewer_scale, z_slab
 from workers.submodel import (Log, configure, freeze, inputs_digest, load_block_model, load_checkpoint,
                               parse_models, partition_keys, placed, save_checkpoint, submodel_folder, write_submodel)
 
@@ -224,16 +225,17 @@ class Refiner:
         self.near = NearBounds(self.scene)
         train = [k for k, c in enumerate(self.scene.cameras) if c.split == "train"]
         block_masks = {b.id: BlockMasks(inputs["partition"], b.id) for b in lv0}
-        masks = {}
-        for k in train:
+
+        def mask(k: int) -> np.ndarray | None:
+            """Pixels of camera k that train some level-0 block (one camera's masks at a time)."""
             m = None
             for b in lv0:
                 if k in b.cameras:
                     mk = block_masks[b.id].get(k, self.scene.cameras[k])
                     m = mk if m is None else (m | mk)
-            if m is not None:
-                masks[k] = m
-        self.rays = load_rays(self.scene, train, masks, self.near)
+            return m
+
+        self.rays = PixelRays.from_masks(self.scene, train, mask, self.near)
         if len(self.rays) == 0:
             raise BadInput(f"{Path(inputs['partition']) / 'masks'}: no training pixel in any level-0 block")
         evals = [k for k, c in enumerate(self.scene.cameras) if c.split == "eval"]

@@ -64,7 +64,7 @@ import torch
 
 from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
                             describe, doc, empty_output, load_recipe, need, to_dict)
-from workers.rays import BlockMasks, masked_rays, sparse_depth_targets, to_local
+from workers.rays import BlockMasks, PixelRays, RaySet, sparse_depth_targets, to_local
 from workers.submodel import (Log, adam_tensors, configure, level_schedule, lr_schedule, read_log, read_state,
                               recipe_digest, restore_adam, save_state, write_submodel)
 
@@ -195,15 +195,46 @@ class BlockInfo:
 
 
 @dataclass
+class Batch:
+    """A batch of training rays in the block-local frame."""
+
+    origins: torch.Tensor  # (n, 3) float32
+    dirs: torch.Tensor  # (n, 3) float32, unit
+    rgb: torch.Tensor  # (n, 3) float32
+    depth_s: torch.Tensor  # (n,) float32 contracted arc length of a sparse point, NaN where none
+    t_min: torch.Tensor  # (n,) float32 near bound of the ray's camera (block-local distance)
+
+
+def local_rays(rs: RaySet, center: np.ndarray, scale: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """World rays -> block-local float32 origins, unit directions and near bounds (the float64
+    subtraction first, docs/design.md §3.2)."""
+    o = ((rs.o - torch.from_numpy(np.asarray(center, dtype=np.float64))) * scale).float()
+    d = rs.d.float()
+    return o, d / d.norm(dim=-1, keepdim=True), (rs.near * scale).float()
+
+
 class Rays:
-    origins: torch.Tensor  # (N, 3) float32, block-local
-    dirs: torch.Tensor  # (N, 3) float32, unit
-    rgb: torch.Tensor  # (N, 3) float32
-    depth_s: torch.Tensor  # (N,) float32 contracted arc length of a sparse point, NaN where none
-    t_min: torch.Tensor  # (N,) float32 near bound of the ray's camera (block-local distance)
+    """The block's training pixels (rays on demand, ``workers.rays.PixelRays``) and the sparse
+    depth targets of the few that have one (ray index -> contracted arc length)."""
+
+    def __init__(self, pixels: PixelRays, center: np.ndarray, scale: float, depth_idx: torch.Tensor,
+                 depth_s: torch.Tensor):
+        self.pixels, self.center, self.scale = pixels, center, scale
+        self.depth_idx, self.depth_s = depth_idx, depth_s  # sorted int64, float32
 
     def __len__(self) -> int:
-        return int(self.origins.shape[0])
+        return len(self.pixels)
+
+    def depth_of(self, idx: torch.Tensor) -> torch.Tensor:
+        if len(self.depth_idx) == 0:
+            return torch.full((len(idx),), float("nan"))
+        pos = torch.searchsorted(self.depth_idx, idx).clamp(max=len(self.depth_idx) - 1)
+        return torch.where(self.depth_idx[pos] == idx, self.depth_s[pos], torch.tensor(float("nan")))
+
+    def batch(self, idx: torch.Tensor) -> Batch:
+        rs = self.pixels.take(idx)
+        o, d, t_min = local_rays(rs, self.center, self.scale)
+        return Batch(o, d, rs.rgb, self.depth_of(idx), t_min)
 
 
 @dataclass
@@ -211,9 +242,13 @@ class EvalView:
     name: str
     image: torch.Tensor  # (H, W, 3)
     mask: torch.Tensor  # (H, W) bool
-    origins: torch.Tensor  # (M, 3) block-local, masked pixels only
-    dirs: torch.Tensor
-    t_min: float = 0.0
+    pixels: PixelRays  # the masked pixels, rays on demand
+    center: np.ndarray
+    scale: float
+
+    def local_rays(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Block-local float32 origins, unit directions and near bounds of the masked pixels."""
+        return local_rays(self.pixels.take(torch.arange(len(self.pixels))), self.center, self.scale)
 
 
 def _attr(obj: Any, name: str, default: Any = None) -> Any:
@@ -259,34 +294,29 @@ def load_block(scene_dir: Path, partition_dir: Path, block_id: str, recipe: Reci
     core_cell = 4.0 / recipe.occupancy_resolution
     heights = HeightField(pts_local, ground_local, 2 * core_cell)
     cams = scene.cameras
-    o_all, d_all, c_all, dep_all, tmin_all = [], [], [], [], []
+    near_of, dep_idx, dep_t, offset = {}, [], [], 0
     for ci in info.cameras:
         cam = _camera(cams, ci, partition_dir, block_id)
         m = masks.get(ci, cam)
         if not m.any():
             continue
-        o, d, rgb = masked_rays(cam, m)
-        o_all.append(to_local(o, info.center, info.scale))
-        d_all.append(d)
-        c_all.append(rgb)
         dep, near = sparse_depth_targets(pts_local, cam, info.center, info.scale, heights, clearance=core_cell)
-        dep_all.append(dep[m])
-        tmin_all.append(np.full(int(m.sum()), near))
-    if not o_all:
+        near_of[ci] = near / info.scale
+        dm = dep[m]
+        has = np.flatnonzero(np.isfinite(dm))
+        dep_idx.append(offset + has)
+        dep_t.append(dm[has])
+        offset += int(m.sum())
+    if not near_of:
         raise BadInput(f"{masks.path}: block {block_id!r} has no training pixels")
-    o = torch.from_numpy(np.concatenate(o_all)).float()
-    d = torch.from_numpy(np.concatenate(d_all)).float()
-    d = d / d.norm(dim=-1, keepdim=True)
-    rgb = torch.from_numpy(np.concatenate(c_all)).float()
-    t_dep = torch.from_numpy(np.concatenate(dep_all))
-    t_min = torch.from_numpy(np.concatenate(tmin_all)).float()
-    depth_s = torch.full((len(o),), float("nan"))
-    has = torch.isfinite(t_dep)
-    if bool(has.any()):
-        idx = torch.nonzero(has).view(-1)
-        segs = ray_segments(o[idx], d[idx], t_min[idx])
-        depth_s[idx] = contracted_distance(segs, t_dep[idx]).float()
-    rays = Rays(o, d, rgb, depth_s, t_min)
+    pixels = PixelRays.from_masks(scene, list(near_of), lambda k: masks.get(k, cams[k]), near_of.__getitem__)
+    idx = torch.from_numpy(np.concatenate(dep_idx).astype(np.int64))
+    depth_s = torch.zeros(len(idx))
+    if len(idx):
+        o, d, t_min = local_rays(pixels.take(idx), info.center, info.scale)
+        segs = ray_segments(o, d, t_min)
+        depth_s = contracted_distance(segs, torch.from_numpy(np.concatenate(dep_t))).float()
+    rays = Rays(pixels, info.center, info.scale, idx, depth_s)
 
     evals = []
     for ci in info.eval_cameras:
@@ -294,13 +324,12 @@ def load_block(scene_dir: Path, partition_dir: Path, block_id: str, recipe: Reci
         m = masks.get(ci, cam)
         if m.sum() < 16:
             continue
-        o, d = cam.rays()
         _, near = sparse_depth_targets(pts_local, cam, info.center, info.scale, heights, clearance=core_cell)
-        evals.append(EvalView(cam.name, torch.from_numpy(cam.load_image()).float(), torch.from_numpy(m),
-                              torch.from_numpy(to_local(o[m], info.center, info.scale)).float(),
-                              torch.from_numpy(d[m]).float(), near))
-    log(f"block {block_id}: {len(rays)} training rays from {len(o_all)} views, "
-        f"{int(has.sum())} with sparse depth; {len(evals)} eval views; {len(pts_local)} points")
+        px = PixelRays.from_masks(scene, [ci], lambda k: m, lambda k: near / info.scale)
+        evals.append(EvalView(cam.name, torch.from_numpy(cam.load_image()).float(), torch.from_numpy(m), px,
+                              info.center, info.scale))
+    log(f"block {block_id}: {len(rays)} training rays from {len(near_of)} views, "
+        f"{len(idx)} with sparse depth; {len(evals)} eval views; {len(pts_local)} points")
     return info, rays, evals, pts_local, ground_local
 
 
@@ -408,7 +437,7 @@ class Trainer:
                                recipe.prior_margin * core_cell, recipe.prior_radius * core_cell)
         self.model.occupancy.set_prior(prior, prior)
         self.prior = prior
-        self.rays = Rays(*(getattr(rays, f.name).to(device) for f in dataclasses.fields(Rays)))
+        self.rays = rays
         self.evals = evals
         params = [p for p in self.model.parameters() if p.requires_grad]
         self.opt = torch.optim.Adam(params, lr=recipe.lr, betas=(0.9, 0.99), eps=1e-15)
@@ -451,13 +480,12 @@ class Trainer:
         bg = torch.rand(n, 3, generator=g) if r.random_background else torch.ones(n, 3)
         sp = occ.random_points(r.sparsity_points, g) if r.sparsity_weight > 0 and r.sparsity_points > 0 else None
         dev = self.device
-        idx_d = idx.to(dev)
-        o, d = self.rays.origins[idx_d], self.rays.dirs[idx_d]
-        out = m.render_rays(o, d, background=bg.to(dev), jitter=jitter.to(dev), early_stop=r.early_stop,
-                            t_min=self.rays.t_min[idx_d])
+        b = self.rays.batch(idx)
+        out = m.render_rays(b.origins.to(dev), b.dirs.to(dev), background=bg.to(dev), jitter=jitter.to(dev),
+                            early_stop=r.early_stop, t_min=b.t_min.to(dev))
         smp = out["samples"]
         w = out["weights"]
-        loss = losses.charbonnier(out["rgb"], self.rays.rgb[idx_d], r.charbonnier_eps)
+        loss = losses.charbonnier(out["rgb"], b.rgb.to(dev), r.charbonnier_eps)
         if r.distortion_weight > 0:
             loss = loss + r.distortion_weight * losses.distortion(w, smp.s0, smp.s1, smp.ray_indices, n)
         if r.accumulation_weight > 0:
@@ -465,7 +493,7 @@ class Trainer:
         if r.depth_weight > 0:
             s_mid = 0.5 * (smp.s0 + smp.s1)
             loss = loss + r.depth_weight * losses.sparse_depth(w, s_mid, smp.ray_indices, out["opacity"],
-                                                               self.rays.depth_s[idx_d],
+                                                               b.depth_s.to(dev),
                                                                r.depth_window * r.step_size)
         if sp is not None:
             sp = sp.to(dev)
@@ -524,8 +552,9 @@ class Trainer:
         ps, ss, ls = [], [], []
         se, npx = 0.0, 0
         for v in views:
-            outr = m.render_rays(v.origins.to(self.device), v.dirs.to(self.device), background=1.0,
-                                 early_stop=r.early_stop, chunk=8192, t_min=v.t_min)
+            o, d, t_min = v.local_rays()
+            outr = m.render_rays(o.to(self.device), d.to(self.device), background=1.0,
+                                 early_stop=r.early_stop, chunk=2048, t_min=t_min.to(self.device))
             pred_px = outr["rgb"].clamp(0, 1).cpu()
             pred = v.image.clone()
             pred[v.mask] = pred_px
