@@ -33,9 +33,12 @@ from bench.docs import cpu_model, write_section  # noqa: E402
 
 HEADING = "## Stage cost against the cost model at two image sizes"
 BUDGETS = {
-    "train": {"steps": 100, "eval_every": 0, "ckpt_every": 0},
-    "lod": {"steps": 50},
-    "refine": {"mlp_steps": 100, "steps": 30},
+    "train": {"steps": 100, "eval_every": 0, "ckpt_every": 0, "eval_max_views": 2},
+    "lod": {"steps": 50, "eval_max_views": 2},
+    "refine": {"mlp_steps": 100, "steps": 30, "eval_max_views": 2},
+    # a 100-step field is fog the bake cannot hold: this benchmark measures cost, not the guards
+    "bake": {"occupancy_max_rays": 1 << 20, "eval_max_views": 2, "min_psnr": 0},
+    "package": {"eval_max_views": 2, "min_psnr": 0},
 }
 STANDALONE_TRAIN = ["--set", "steps=20", "--set", "eval_every=0", "--set", "rays_per_batch=1024"]
 

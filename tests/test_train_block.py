@@ -265,3 +265,40 @@ def test_cli_help_and_run(tiny_city, tmp_path, one_thread, capsys):
     assert tb.main(base + ["--out", str(tmp_path / "o2"), "--config", str(bad)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "stepz" in err and not (tmp_path / "o2").exists()
+
+
+def _peak_rss_mb(cmd: list[str]) -> float:
+    """Peak RSS (MB) of one child process, from its own rusage."""
+    import os
+
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, ru = os.wait4(proc.pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0, proc.stderr.read().decode()[-2000:]
+    return ru.ru_maxrss / 1024
+
+
+@pytest.mark.slow
+def test_a_task_memory_does_not_grow_with_the_photos(tmp_path):
+    """The same city photographed at 64x48 and at 256x192 (16x the pixels): the standalone
+    train_block's peak RSS grows by the compact pixels (7 bytes each) and the photos, not by a
+    float64 ray per pixel (measured: +16 MB; with float64 rays +111 MB)."""
+    from workers import ingest, partition, synth
+
+    peaks = {}
+    for w, h in ((64, 48), (256, 192)):
+        root = tmp_path / f"c{w}"
+        for d in ("synth", "scene", "part"):
+            (root / d).mkdir(parents=True)
+        rec = parse(synth.Recipe, {
+            "width": w, "height": h, "supersample": 1, "n_buildings": 6, "n_trees": 8, "extent_m": 100.0,
+            "footprint_m": [10.0, 20.0], "height_range_m": [8.0, 30.0], "points_per_image": 64, "eval_every": 4,
+            "capture": {"circles": 2, "images_per_circle": 8, "altitude_m": [50.0, 80.0], "radius_m": [90.0, 70.0]}})
+        synth.run(rec, {}, root / "synth")
+        ingest.run(ingest.Recipe(), {"source": root / "synth"}, root / "scene")
+        partition.run(parse(partition.Recipe, {"grid": [2, 1], "min_cameras": 2, "min_rays_per_camera": 16}),
+                      {"scene": root / "scene"}, root / "part")
+        sets = [f"{k}={v}" for k, v in {**TINY, "steps": 4, "eval_every": 0}.items()]
+        peaks[w] = _peak_rss_mb([sys.executable, "-m", "workers.train_block", "--scene", str(root / "scene"),
+                                 "--partition", str(root / "part"), "--block", "L0_0_0", "--out", str(root / "tb"),
+                                 "--threads", "1", *[a for s in sets for a in ("--set", s)]])
+    assert peaks[256] - peaks[64] < 40, peaks
