@@ -53,7 +53,7 @@ from citymath.geometry import ray_aabb
 from citymath.sampling import sample_rays
 from citymath.volrend import blend_blocks, render_blocks, weights_from_density
 
-__all__ = ["Placed", "box_bounds", "owns", "block_samples", "composite", "crossing_order_from_samples",
+__all__ = ["Placed", "world_to_local", "box_bounds", "owns", "block_samples", "composite", "crossing_order_from_samples",
            "geometric_order", "seam_mask", "inside_mask"]
 
 
@@ -109,9 +109,14 @@ class Placed:
         return self._lohi
 
     def to_local(self, o_world: torch.Tensor) -> torch.Tensor:
-        """World (float64) -> local float32: subtract the centre in float64 first, then scale."""
-        c = torch.as_tensor(self.center, dtype=torch.float64, device=o_world.device)
-        return ((o_world.double() - c) * self.scale).float()
+        return world_to_local(o_world, self.center, self.scale)
+
+
+def world_to_local(o_world: torch.Tensor, center, scale: float) -> torch.Tensor:
+    """World (float64) -> block-local float32: subtract the centre in float64 first, then scale
+    (docs/design.md §3.2). A point 500000.25 m from the origin, centre 500000, scale 0.05: 0.0125."""
+    c = torch.as_tensor(np.asarray(center, dtype=np.float64), device=o_world.device)
+    return ((o_world.double() - c) * scale).float()
 
 
 def _empty_part(device) -> dict:

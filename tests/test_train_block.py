@@ -24,16 +24,14 @@ TINY = {
 }
 
 
-@pytest.fixture(scope="module")
-def tiny_city(tmp_path_factory):
-    """synth -> ingest -> partition (2 x 1 blocks) of a 48 x 36 pixel, 16-view city."""
+def make_city(root: Path, width: int = 48, height: int = 36) -> dict:
+    """synth -> ingest -> partition (2 x 1 blocks) of a 16-view city photographed at width x height."""
     from workers import ingest, partition, synth
 
-    root = tmp_path_factory.mktemp("tinycity")
     for d in ("synth", "scene", "part"):
-        (root / d).mkdir()
+        (root / d).mkdir(parents=True)
     rec = parse(synth.Recipe, {
-        "width": 48, "height": 36, "supersample": 1, "n_buildings": 6, "n_trees": 8, "extent_m": 100.0,
+        "width": width, "height": height, "supersample": 1, "n_buildings": 6, "n_trees": 8, "extent_m": 100.0,
         "footprint_m": [10.0, 20.0], "height_range_m": [8.0, 30.0], "points_per_image": 64, "eval_every": 4,
         "capture": {"circles": 2, "images_per_circle": 8, "altitude_m": [50.0, 80.0], "radius_m": [90.0, 70.0]}})
     synth.run(rec, {}, root / "synth")
@@ -41,6 +39,12 @@ def tiny_city(tmp_path_factory):
     partition.run(parse(partition.Recipe, {"grid": [2, 1], "min_cameras": 2, "min_rays_per_camera": 16}),
                   {"scene": root / "scene"}, root / "part")
     return {"scene": root / "scene", "partition": root / "part"}
+
+
+@pytest.fixture(scope="module")
+def tiny_city(tmp_path_factory):
+    """The 48 x 36 pixel city."""
+    return make_city(tmp_path_factory.mktemp("tinycity"))
 
 
 @pytest.fixture
@@ -282,23 +286,12 @@ def test_a_task_memory_does_not_grow_with_the_photos(tmp_path):
     """The same city photographed at 64x48 and at 256x192 (16x the pixels): the standalone
     train_block's peak RSS grows by the compact pixels (7 bytes each) and the photos, not by a
     float64 ray per pixel (measured: +16 MB; with float64 rays +111 MB)."""
-    from workers import ingest, partition, synth
-
     peaks = {}
     for w, h in ((64, 48), (256, 192)):
         root = tmp_path / f"c{w}"
-        for d in ("synth", "scene", "part"):
-            (root / d).mkdir(parents=True)
-        rec = parse(synth.Recipe, {
-            "width": w, "height": h, "supersample": 1, "n_buildings": 6, "n_trees": 8, "extent_m": 100.0,
-            "footprint_m": [10.0, 20.0], "height_range_m": [8.0, 30.0], "points_per_image": 64, "eval_every": 4,
-            "capture": {"circles": 2, "images_per_circle": 8, "altitude_m": [50.0, 80.0], "radius_m": [90.0, 70.0]}})
-        synth.run(rec, {}, root / "synth")
-        ingest.run(ingest.Recipe(), {"source": root / "synth"}, root / "scene")
-        partition.run(parse(partition.Recipe, {"grid": [2, 1], "min_cameras": 2, "min_rays_per_camera": 16}),
-                      {"scene": root / "scene"}, root / "part")
+        city = make_city(root, w, h)
         sets = [f"{k}={v}" for k, v in {**TINY, "steps": 4, "eval_every": 0}.items()]
-        peaks[w] = _peak_rss_mb([sys.executable, "-m", "workers.train_block", "--scene", str(root / "scene"),
-                                 "--partition", str(root / "part"), "--block", "L0_0_0", "--out", str(root / "tb"),
+        peaks[w] = _peak_rss_mb([sys.executable, "-m", "workers.train_block", "--scene", str(city["scene"]),
+                                 "--partition", str(city["partition"]), "--block", "L0_0_0", "--out", str(root / "tb"),
                                  "--threads", "1", *[a for s in sets for a in ("--set", s)]])
     assert peaks[256] - peaks[64] < 40, peaks

@@ -141,9 +141,6 @@ class RaySet:
     def __len__(self) -> int:
         return int(self.o.shape[0])
 
-    def take(self, idx: torch.Tensor) -> "RaySet":
-        return RaySet(self.o[idx], self.d[idx], self.rgb[idx], self.near[idx])
-
 
 class PixelRays:
     """Training pixels of some cameras, held compactly; their rays are built per batch.
@@ -171,10 +168,9 @@ class PixelRays:
         """The pixels of ``mask(k)`` (bool HxW, or None: no pixel) of the scene's ``cameras``;
         ``near(k)`` each camera's near bound. One mask and one photo at a time, into storage sized
         up front (a mask is asked for twice: to count, then to fill)."""
-        counts = {k: int(np.count_nonzero(m)) for k in cameras if (m := mask(k)) is not None}
-        ks = [k for k in cameras if counts.get(k)]
-        counts = [counts[k] for k in ks]
-        starts = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)])
+        n = {k: 0 if (m := mask(k)) is None else int(np.count_nonzero(m)) for k in cameras}
+        ks = [k for k in cameras if n[k]]
+        starts = np.concatenate([[0], np.cumsum([n[k] for k in ks], dtype=np.int64)])
         pix = np.empty(int(starts[-1]), dtype=np.int32)
         rgb8 = np.empty((int(starts[-1]), 3), dtype=np.uint8)
         for a, k in enumerate(ks):

@@ -208,7 +208,9 @@ class Batch:
 def local_rays(rs: RaySet, center: np.ndarray, scale: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """World rays -> block-local float32 origins, unit directions and near bounds (the float64
     subtraction first, docs/design.md §3.2)."""
-    o = ((rs.o - torch.from_numpy(np.asarray(center, dtype=np.float64))) * scale).float()
+    from citymath.composite import world_to_local
+
+    o = world_to_local(rs.o, center, scale)
     d = rs.d.float()
     return o, d / d.norm(dim=-1, keepdim=True), (rs.near * scale).float()
 
