@@ -93,7 +93,8 @@ CANDIDATE_SAMPLES_FRACTION = _TOY_CANDIDATES_PER_RAY / 512
 #: grows like the inverse cell size, sqrt(n_blocks / 4).
 RAY_MULTIPLICITY_2X2 = 1.93
 
-PIXEL_BYTES = 7              # workers.rays.PixelRays: int32 pixel index, uint8 RGB (rays built per batch)
+PIXEL_BYTES = 7              # workers.rays.PixelRays: int32 pixel index, uint8 RGB (rays built per batch),
+                             # at most a stage's pixel_cache_mb (a uniform subset beyond it)
 CUDA_CONTEXT_GB = 1.5        # CUDA context + torch allocator slack (typical for torch 2.x)
 HOST_RUNTIME_GB = 3.0        # python, torch, ray worker, image decode buffers
 ALLOCATOR_FACTOR = 1.2       # caching allocator fragmentation over the live-tensor sum
@@ -102,8 +103,9 @@ SETUP_RAYS_PER_S = 1.0e5     # loading a block's rays (masks, images, sparse dep
                              # 363k rays took 3.4 CPU s (measured with the throughput above)
 DECODE_PIXELS_PER_S = 50e6   # PNG/JPEG decode per core (libpng / libjpeg-turbo order of magnitude)
 IMAGE_BYTES_PER_PIXEL = 1.5  # compressed photo bytes per pixel (8-bit RGB at ~2:1)
-PRISM_TEST_S = 0.22e-6       # partition: one pixel ray against one block prism, numpy, one core;
-                             # measured: toycity 2x2 (+1 coarse block) over 0.92 MP in 1.0 s
+PARTITION_BOX_S = 0.45e-3    # partition: one block prism's pixel runs in one camera, fixed part, and
+PARTITION_ROW_S = 1.0e-6     # per image row (outline, band tests); one core, measured on toycity's
+                             # prisms at 160x120 .. 5120x3840: 0.58, 0.83, 2.48, 4.28 ms per prism
 EVAL_PIXELS_FRACTION = 0.25  # share of an eval view's pixels that belong to the block
 
 SYNTH_S_PER_RAY = 15e-6      # the procedural city's ray caster: toycity (48 x 160x120, 2x2
@@ -352,6 +354,11 @@ def _dev(bytes_: float, gpu: bool) -> float:
     return bytes_ + (CUDA_CONTEXT_GB * GB if gpu else 0.0)
 
 
+def _held(pixels: float, recipe) -> float:
+    """Host bytes of a stage's training pixels: 7 each, at most its ``pixel_cache_mb``."""
+    return min(pixels * PIXEL_BYTES, recipe.pixel_cache_mb * 1e6)
+
+
 def train_cost(r, res, n_rays: float, n_eval_views: int, width: int, height: int) -> dict[str, float]:
     """One train_block task: memory (bytes) and time (seconds), itemized."""
     u = _Unit(r, res)
@@ -361,7 +368,7 @@ def train_cost(r, res, n_rays: float, n_eval_views: int, width: int, height: int
     act = (n_samples + r.sparsity_points) * activation_bytes_per_sample(r) * ALLOCATOR_FACTOR
     transient = n_samples * transient_bytes_per_sample(r)
     occ = r.occupancy_resolution**3 * 9.0  # float32 density, float32 step, bool
-    rays = n_rays * PIXEL_BYTES  # on the host: a batch's rays are built there and moved
+    rays = _held(n_rays, r)  # on the host: a batch's rays are built there and moved
     work = state + act + transient + occ
     dev = _dev(work, u.gpu)
     host = rays + 12.0 * P + HOST_RUNTIME_GB * GB + (0.0 if u.gpu else work)
@@ -396,9 +403,9 @@ def distill_cost(cfg, res, block: BlockLoad, n_children: int) -> dict[str, float
     pool = min(lr.target_pool, block.n_rays) * 44.0  # cached targets: rgb, diffuse, features, opacity
     work = 16.0 * P + n_children * 4.0 * P + act + pool + lr.rays_per_batch * u.kept * transient_bytes_per_sample(r)
     # the coarse block's pixels stay on the host (workers.rays.PixelRays, 7 bytes each); batches move
-    host = block.n_rays * PIXEL_BYTES + (n_children + 3) * 4.0 * P + HOST_RUNTIME_GB * GB
+    host = _held(block.n_rays, lr) + (n_children + 3) * 4.0 * P + HOST_RUNTIME_GB * GB
     return {"seconds": pool_s + lr.steps * step_s + ckpt_s + setup_s, "device_bytes": _dev(work, u.gpu) if u.gpu
-            else 0.0, "host_bytes": host + (0.0 if u.gpu else work), "rays_host": block.n_rays * PIXEL_BYTES}
+            else 0.0, "host_bytes": host + (0.0 if u.gpu else work), "rays_host": _held(block.n_rays, lr)}
 
 
 def refine_cost(cfg, res, blocks: list[BlockLoad], train_pixels: float, n_levels: int) -> dict[str, float]:
@@ -415,7 +422,7 @@ def refine_cost(cfg, res, blocks: list[BlockLoad], train_pixels: float, n_levels
     n_ckpt = rr.steps // rr.ckpt_every if rr.ckpt_every else 0
     ckpt_s = n_ckpt * 12.0 * P * len(blocks) / STORE_BYTES_PER_S
     setup_s = train_pixels / SETUP_RAYS_PER_S + len(blocks) * 4.0 * P / STORE_BYTES_PER_S
-    rays_host = train_pixels * PIXEL_BYTES
+    rays_host = _held(train_pixels, rr)
     return {"seconds": phase1 + phase2 + ckpt_s + setup_s,
             "device_bytes": _dev(state + act, u.gpu) if u.gpu else 0.0,
             "host_bytes": rays_host + 12.0 * P * len(blocks) + HOST_RUNTIME_GB * GB + (0 if u.gpu else state + act),
@@ -556,10 +563,15 @@ def _ingest_cost(wl: _Workload, node) -> tuple[float, float, float]:
 
 
 def _partition_cost(wl: _Workload, node) -> tuple[float, float, float]:
-    secs = wl.all_px * len(wl.blocks) * PRISM_TEST_S + wl.all_px / 8 / STORE_BYTES_PER_S
+    # every camera against every prism (and the level-0 cells once more, before weak ones merge),
+    # spread over the node's CPUs (on Ray, over the cluster's: this is the upper bound)
+    n_l0 = sum(1 for b in wl.blocks if b.level == 0)
+    per_box = PARTITION_BOX_S + wl.h * PARTITION_ROW_S
+    cpus = max(1, int(node.resources.num_cpus))
+    secs = wl.n_img * (len(wl.blocks) + n_l0) * per_box / cpus + wl.n_img * len(wl.blocks) * wl.h * 12 / STORE_BYTES_PER_S
     host = (HOST_RUNTIME_GB + 2.0) * GB
-    wl.notes_by_stage[node.stage] = (f"every pixel's ray against {len(wl.blocks)} block prisms at "
-                                     f"{PRISM_TEST_S * 1e6:.2f} us (numpy: one core, more CPUs do not help)")
+    wl.notes_by_stage[node.stage] = (f"{wl.n_img} cameras x {len(wl.blocks)} block prisms (+{n_l0} cells), "
+                                     f"pixel runs per row at {per_box * 1e3:.1f} ms a prism; {cpus} CPU(s)")
     return secs, host, 0.0
 
 

@@ -132,12 +132,14 @@ def test_cache_key_ignores_resources_and_tracks_recipe(tmp_path):
     ("train:\n  steps: ten\n", "train.steps: expected an integer, got 'ten'"),
     ("partition:\n  grid: [2]\n", "partition.grid"),
     ("source:\n  kind: colmap\n", "source: path: required"),
+    ("train:\n  pixel_cache_mb: 0.005\n", "train: pixel_cache_mb: 0.005 MB holds 714 training pixels, fewer than one batch"),
+    ("refine:\n  pixel_cache_mb: 0\n", "refine: pixel_cache_mb: 0 MB holds 0 training pixels"),
     ("- a\n- b\n", "expected a mapping at the top level"),
     ("a: [\n", "not valid YAML"),
 ])
 def test_bad_config_is_one_line_error_and_writes_nothing(tmp_path, text, message):
     path = tmp_path / "bad.yaml"
-    path.write_text(text + "store:\n  url: store\n" if text.startswith(("bogus", "train", "part",
+    path.write_text(text + "store:\n  url: store\n" if text.startswith(("bogus", "train", "part", "refine",
                                                                          "source")) else text)
     proc = subprocess.run([sys.executable, "-m", "orchestrator", "run", str(path)],
                           capture_output=True, text=True, cwd=tmp_path, timeout=120)

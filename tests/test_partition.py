@@ -11,8 +11,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import aerial_world, write_capture
+from conftest import aerial_world, look_at, street_world, write_capture
 from workers import ingest, partition
+from citymath.projection import box_image_hull
+from workers import common
 from workers.common import BadInput, parse
 
 FAST = dict(min_block_pixels=4.0)  # the test images are tiny (48x36)
@@ -205,10 +207,145 @@ def test_far_rays_train_the_outer_block_they_leave_through(scene_dir, tmp_path):
                 assert np.all(far == part._index[bid])
 
 
+def per_pixel_masks(scene: ingest.Scene, part: partition.Partition) -> dict:
+    """The assignment rule evaluated on every pixel (the partition's first implementation, which
+    stored these masks bit by bit): {(block, camera): mask} and {block: (cameras, rays, eval)}."""
+    r = part.meta["recipe"]
+    masks, lists = {}, {b.id: ([], [], []) for b in part.blocks}
+    for k, cam in enumerate(scene.cameras):
+        o, d = cam.rays(normalize=False)
+        o, d = o.reshape(-1, 3)[0], d.reshape(-1, 3)
+        for lv in part.levels:
+            bl = part.level_blocks(lv.level)
+            hit = partition.prism_hits(o, d, np.array([prism_of(b, lv, r["margin"]) for b in bl]))
+            nohit = ~hit.any(1)
+            ic = int(np.clip(np.searchsorted(lv.edges(0)[1:-1], o[0], side="right"), 0, lv.nx - 1))
+            jc = int(np.clip(np.searchsorted(lv.edges(1)[1:-1], o[1], side="right"), 0, lv.ny - 1))
+            fi = np.where(d[:, 0] > 0, lv.nx - 1, np.where(d[:, 0] < 0, 0, ic))
+            fj = np.where(d[:, 1] > 0, lv.ny - 1, np.where(d[:, 1] < 0, 0, jc))
+            far = np.where(nohit, part.owner_table(lv.level)[fi, fj], -1)
+            for a, b in enumerate(bl):
+                if hit[:, a].sum() < r["min_rays_per_camera"]:
+                    continue
+                m = hit[:, a] | (far == part.blocks.index(b)) if r["far_rays"] else hit[:, a]
+                masks[b.id, k] = m
+                cams, rays, evals = lists[b.id]
+                if cam.split == "train":
+                    cams.append(k)
+                    rays.append(int(m.sum()))
+                else:
+                    evals.append(k)
+    return masks, lists
+
+
+def assert_same_as_per_pixel(scene_dir: Path, part: partition.Partition) -> int:
+    scene = ingest.Scene.load(scene_dir)
+    masks, lists = per_pixel_masks(scene, part)
+    for b in part.blocks:
+        assert (b.cameras, b.camera_rays, b.eval_cameras) == lists[b.id], b.id
+    for (bid, k), m in masks.items():
+        assert np.array_equal(part.mask(bid, k).ravel(), m), (bid, k)
+    return sum(int(m.sum()) for m in masks.values())
+
+
+def test_training_pixels_are_those_of_the_per_pixel_rule(full, scene_dir):
+    """Pixel runs from the projected prisms select exactly the pixels that testing every pixel's ray
+    selects: aerial views, all LOD levels, far rays on."""
+    assert assert_same_as_per_pixel(scene_dir, full) > 10_000
+
+
+def test_per_pixel_rule_with_sky_and_far_rays(tmp_path):
+    """Street-level views looking slightly up: many rays cross no prism (far rays), and cameras
+    stand inside the outer blocks' prisms."""
+    cap = write_capture(tmp_path / "src", street_world(size=(40, 30)))
+    ingest.run(ingest.Recipe(), {"source": cap.path}, tmp_path / "scene")
+    part = make_partition(tmp_path / "scene", tmp_path / "p", grid=[3, 2], min_cameras=1, lod="full")
+    assert part.meta["unassigned_ray_fraction"] < 0.5
+    assert assert_same_as_per_pixel(tmp_path / "scene", part) > 5_000
+
+
+def test_per_pixel_rule_on_the_demo_city(tmp_path):
+    """The demo's procedural city (configs/toycity.yaml's synth and partition, at 64x48)."""
+    from workers import synth
+
+    rec = parse(synth.Recipe, {"seed": 0, "width": 64, "height": 48, "supersample": 1}, "synth")
+    synth.run(rec, {}, tmp_path / "synth")
+    ingest.run(ingest.Recipe(), {"source": tmp_path / "synth"}, tmp_path / "scene")
+    part = make_partition(tmp_path / "scene", tmp_path / "p", grid=[2, 2])
+    assert len(part.blocks) == 5
+    assert assert_same_as_per_pixel(tmp_path / "scene", part) > 100_000
+
+
+def test_partition_over_processes_equals_serial(scene_dir, tmp_path, monkeypatch):
+    make_partition(scene_dir, tmp_path / "serial", grid=[3, 2], lod="full")
+    monkeypatch.setattr(common, "MIN_ITEMS_PER_TASK", 4)
+    monkeypatch.setenv("CITYWEB_NUM_CPUS", "2")
+    calls = []
+    real = common.parallel_map
+
+    def spy(fn, items):
+        calls.append(len(items))
+        return real(fn, items)
+
+    monkeypatch.setattr(partition, "parallel_map", spy)
+    make_partition(scene_dir, tmp_path / "pool", grid=[3, 2], lod="full")
+    assert calls and max(calls) >= 8
+    for a in sorted((tmp_path / "serial").rglob("*.npz")):
+        assert a.read_bytes() == (tmp_path / "pool" / a.relative_to(tmp_path / "serial")).read_bytes()
+    assert (tmp_path / "serial" / "partition.json").read_text() == (tmp_path / "pool" / "partition.json").read_text()
+
+
+def test_parallel_map_keeps_order(monkeypatch):
+    monkeypatch.setattr(common, "MIN_ITEMS_PER_TASK", 2)
+    monkeypatch.setenv("CITYWEB_NUM_CPUS", "3")
+    assert common.parallel_map(abs, list(range(-10, 0))) == list(range(10, 0, -1))
+
+
+@st.composite
+def camera_and_box(draw):
+    C = np.array([draw(st.floats(-50, 50)), draw(st.floats(-50, 50)), draw(st.floats(0.5, 80))])
+    target = np.array([draw(st.floats(-60, 60)), draw(st.floats(-60, 60)), draw(st.floats(-10, 40))])
+    if np.linalg.norm(target - C) < 1 or np.linalg.norm((target - C)[:2]) < 1e-3:
+        target = C + np.array([1.0, 0.5, -0.3])
+    R = look_at(C, target, draw(st.floats(-0.5, 0.5)))
+    f = draw(st.floats(8, 80))
+    lo = [draw(st.floats(-40, 30)) for _ in range(3)]
+    ext = [draw(st.floats(0.5, 40)) for _ in range(3)]
+    box = np.array([lo[0], lo[0] + ext[0], lo[1], lo[1] + ext[1], lo[2], lo[2] + ext[2]])
+    for a in range(4):
+        if draw(st.booleans()):
+            box[a] = -np.inf if a % 2 == 0 else np.inf
+    cam = ingest.Camera(name="c", width=draw(st.integers(8, 48)), height=draw(st.integers(8, 40)), fx=f,
+                        fy=f * draw(st.floats(0.9, 1.1)), cx=draw(st.floats(0, 40)), cy=draw(st.floats(0, 30)),
+                        c2w=np.concatenate([R, C[:, None]], 1), split="train", image="c.png")
+    return cam, box
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(camera_and_box())
+def test_box_spans_equal_every_pixel_tested(cb):
+    """Random cameras (inside, beside, above boxes; looking anywhere) and boxes with infinite sides."""
+    cam, box = cb
+    o, d = cam.rays(normalize=False)
+    ref = partition.prism_hits(o.reshape(-1, 3)[0], d.reshape(-1, 3), box[None])[:, 0].reshape(cam.height, cam.width)
+    lo, hi = partition.box_spans(cam, box[None])
+    cols = np.arange(cam.width)[None, :]
+    got = (cols >= lo[0][:, None]) & (cols < hi[0][:, None])
+    assert np.array_equal(got, ref)
+
+
+def test_box_hull_of_a_cube_in_front():
+    hull = box_image_hull([-.5, .5, -.5, .5, 9.5, 10.5], np.zeros(3), np.eye(3), 100, 100, 50, 50, 100, 100)
+    assert np.allclose(hull.min(0), 50 - 50 / 9.5) and np.allclose(hull.max(0), 50 + 50 / 9.5)
+    assert len(box_image_hull([-1, 1, -1, 1, -5, -2], np.zeros(3), np.eye(3), 100, 100, 50, 50, 100, 100)) == 0
+    # beside the image: outside the view, though in front
+    assert len(box_image_hull([20, 21, -.5, .5, 9.5, 10.5], np.zeros(3), np.eye(3), 100, 100, 50, 50, 100, 100)) == 0
+
+
 def test_camera_lists_and_masks(full, scene_dir):
     scene = ingest.Scene.load(scene_dir)
     rays = json.loads((full.root / "partition.json").read_text())
-    assert rays["format"] == "cityweb.partition/1"
+    assert rays["format"] == "cityweb.partition/2"
     for b in full.blocks:
         assert b.cameras == sorted(b.cameras) and len(b.camera_rays) == len(b.cameras)
         assert all(scene.cameras[k].split == "train" for k in b.cameras)
@@ -364,3 +501,30 @@ def test_cli_success_and_summary(scene_dir, tmp_path, capsys):
     metrics = json.loads(out.splitlines()[0])
     assert metrics["grid"] == [2, 2] and metrics["n_blocks"] == sum(metrics["blocks_per_level"])
     assert "partition: 2x2 grid" in out and "L0_1_1" in out and "cameras" in out
+
+
+def test_partition_work_grows_with_rows_not_pixels(tmp_path, monkeypatch):
+    """The same capture at 4x the width and height (16x the pixels): the exact ray tests the partition
+    runs grow about 4x (the prisms' outlines), and the stored runs about 4x (the rows)."""
+    tested = []
+    real = partition.prism_hits
+
+    def counting(o, d, boxes):
+        tested[-1] += len(d) * len(boxes)
+        return real(o, d, boxes)
+
+    monkeypatch.setattr(partition, "prism_hits", counting)
+    sizes = {}
+    for w, h in ((32, 24), (128, 96)):
+        cap = write_capture(tmp_path / f"src{w}", aerial_world(size=(w, h), focal=30.0 * w / 32))
+        ingest.run(ingest.Recipe(), {"source": cap.path}, tmp_path / f"scene{w}")
+        tested.append(0)
+        part = make_partition(tmp_path / f"scene{w}", tmp_path / f"p{w}", grid=[3, 2], lod="full")
+        runs = 0
+        for b in part.blocks:
+            with np.load(part.root / "masks" / f"{b.id}.npz") as z:
+                runs += sum(len(z[k]) for k in z.files)
+        sizes[w] = (tested[-1], runs, sum(b.n_rays for b in part.blocks))
+    (t0, r0, n0), (t1, r1, n1) = sizes[32], sizes[128]
+    assert 14 < n1 / n0 < 18  # 16x the assigned pixels
+    assert t1 / t0 < 6 and r1 / r0 < 6, sizes

@@ -158,3 +158,40 @@ def test_job_submit_on_loopback_cluster(tmp_path, loopback_cluster):
     # The run record keeps the same final values, whatever the exporter did with them.
     live = runs[0]["nodes"][node]["live"]
     assert live["psnr"] == pytest.approx(psnr[0]) and live["step"] > 0
+
+
+def test_partition_spreads_its_cameras_over_ray_tasks(tmp_path):
+    """Inside a Ray graph the partition's per-camera work runs as Ray tasks (workers.common.parallel_map),
+    with the same artifact as a serial run."""
+    from conftest import aerial_world, write_capture
+    from workers import ingest, partition
+    from workers.common import parse
+
+    cap = write_capture(tmp_path / "src", aerial_world(size=(40, 30), rings=((70.0, 50.0, 24), (45.0, 80.0, 16))))
+    ingest.run(ingest.Recipe(), {"source": cap.path}, tmp_path / "scene")
+    recipe = {"grid": [3, 2], "min_block_pixels": 4.0}
+    partition.run(parse(partition.Recipe, recipe, "partition"), {"scene": tmp_path / "scene"}, tmp_path / "serial")
+    script = f"""
+import ray
+from ray.util.state import list_tasks
+from workers import partition
+from workers.common import parse
+ray.init(num_cpus=2)
+@ray.remote(num_cpus=1)
+def node():
+    partition.run(parse(partition.Recipe, {recipe!r}, "partition"), {{"scene": {str(tmp_path / "scene")!r}}},
+                  {str(tmp_path / "ray")!r})
+ray.get(node.remote())
+import time
+time.sleep(2)  # task events reach the state API in batches
+tasks = list_tasks(address=ray.get_runtime_context().gcs_address, limit=1000)
+print("chunks", sum(t.func_or_class_name == "_map_chunk" for t in tasks))
+"""
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1])
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert int(out.stdout.split("chunks")[-1]) >= 2
+    for a in sorted((tmp_path / "serial").rglob("*")):
+        if a.is_file():
+            assert a.read_bytes() == (tmp_path / "ray" / a.relative_to(tmp_path / "serial")).read_bytes(), a.name

@@ -218,7 +218,8 @@ def test_bad_inputs(chain, tmp_path, capsys):
 @pytest.mark.parametrize("damage, needle", [
     ("truncated", "{id}.npz: cannot read the block's pixel masks"),
     ("missing camera", "{id}.npz: no mask 'cam_{k}' for camera "),
-    ("short", r"{id}.npz:cam_{k}: mask has 8 bits, expected"),
+    ("bad shape", r"{id}.npz:cam_{k}: pixel runs: expected an \(n, 3\) integer array"),
+    ("outside", r"{id}.npz:cam_{k}: pixel runs outside the \d+x\d+ image"),
 ])
 def test_a_damaged_mask_is_one_bad_input_naming_the_file(chain, tmp_path, damage, needle):
     """One failure policy for the partition's masks (workers.rays.BlockMasks), in every training stage."""
@@ -237,8 +238,10 @@ def test_a_damaged_mask_is_one_bad_input_naming_the_file(chain, tmp_path, damage
         key = f"cam_{b.cameras[0]}"
         if damage == "missing camera":
             del masks[key]
+        elif damage == "bad shape":
+            masks[key] = masks[key][:, :2]
         else:
-            masks[key] = masks[key][:1]
+            masks[key] = masks[key] + np.array([0, 0, 100_000], dtype=masks[key].dtype)
         np.savez(path, **masks)
     with pytest.raises(BadInput, match=needle.format(id=fine.id, k=fine.cameras[0])):
         rf.run(parse(rf.Recipe, FAST, "refine"), {**inputs_of(chain), "partition": part}, tmp_path / "r",

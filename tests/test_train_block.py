@@ -207,6 +207,48 @@ def test_pixel_rays_are_the_cameras_rays_at_the_masked_pixels(tiny_city):
     assert torch.equal(sub.o, rs.o[idx]) and torch.equal(sub.d, rs.d[idx]) and torch.equal(sub.rgb, rs.rgb[idx])
 
 
+def test_a_pixel_cache_smaller_than_the_block_holds_a_uniform_subset(tiny_city):
+    """``limit`` (a stage's pixel_cache_mb): exactly that many of the block's pixels, each camera's
+    share about its share of the pixels, the same subset for the same seed."""
+    from workers.ingest import Scene
+
+    scene = Scene.load(tiny_city["scene"])
+    _, _, info = tb.find_block(tiny_city["partition"], "L0_0_0")
+    bm = rays.BlockMasks(tiny_city["partition"], "L0_0_0")
+    masks = {k: bm.get(k, scene.cameras[k]) for k in info.cameras}
+    full = rays.PixelRays.from_masks(scene, info.cameras, masks.get, lambda k: 0.0)
+    n = len(full) // 3
+    sub = rays.PixelRays.from_masks(scene, info.cameras, masks.get, lambda k: 0.0, limit=n, seed=1)
+    again = rays.PixelRays.from_masks(scene, info.cameras, masks.get, lambda k: 0.0, limit=n, seed=1)
+    other = rays.PixelRays.from_masks(scene, info.cameras, masks.get, lambda k: 0.0, limit=n, seed=2)
+    assert len(sub) == n and torch.equal(sub.pix, again.pix) and not torch.equal(sub.pix, other.pix)
+    for a, k in enumerate(info.cameras):
+        got = sub.pix[sub.starts[a]:sub.starts[a + 1]].numpy()
+        assert np.all(np.diff(got) > 0) and masks[k].reshape(-1)[got].all()  # the camera's own pixels
+        share = masks[k].sum() / len(full)
+        assert abs(len(got) - share * n) <= 5 * np.sqrt(share * n) + 2
+        assert torch.equal(sub.rgb8[sub.starts[a]:sub.starts[a + 1]],
+                           torch.from_numpy(rays.photo_u8(scene.cameras[k]).reshape(-1, 3)[got]))
+    assert len(rays.PixelRays.from_masks(scene, info.cameras, masks.get, lambda k: 0.0, limit=len(full))) == len(full)
+
+
+def test_train_block_within_its_pixel_cache(tiny_city):
+    """A block with more pixels than its cache trains on the subset; its sparse depth targets are those
+    of the held pixels, the same values as with the whole set."""
+    whole = _recipe()
+    info, all_rays, *_ = tb.load_block(tiny_city["scene"], tiny_city["partition"], whole.block, whole, log=lambda s: None)
+    small = _recipe(pixel_cache_mb=len(all_rays) // 2 * rays.PIXEL_BYTES / 1e6)
+    _, rs_, *_ = tb.load_block(tiny_city["scene"], tiny_city["partition"], small.block, small, log=lambda s: None)
+    assert len(rs_) == rays.cache_pixels(small.pixel_cache_mb) < len(all_rays)
+    key = lambda r, i: (int(r.pixels.camera_of(torch.tensor([i]))), int(r.pixels.pix[i]))
+    whole_depth = {key(all_rays, int(i)): float(v) for i, v in zip(all_rays.depth_idx, all_rays.depth_s)}
+    held = {key(rs_, i) for i in range(len(rs_))}
+    got = {key(rs_, int(i)): float(v) for i, v in zip(rs_.depth_idx, rs_.depth_s)}
+    assert got and got == {k: v for k, v in whole_depth.items() if k in held}
+    with pytest.raises(BadInput, match="pixel_cache_mb: .* fewer than one batch"):
+        _recipe(pixel_cache_mb=0.001)
+
+
 def test_a_batch_is_the_block_local_ray_with_its_depth_target(tiny_city):
     rec = _recipe()
     info, rs_, evals, pts, ground = tb.load_block(tiny_city["scene"], tiny_city["partition"], rec.block, rec,

@@ -312,6 +312,48 @@ def staged(out: Path) -> typing.Iterator[Path]:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+#: fewest items a parallel task gets: below this, a task's start-up costs more than it saves
+MIN_ITEMS_PER_TASK = 16
+
+
+def task_cpus() -> int:
+    """CPUs this stage may use: the orchestrator's ``CITYWEB_NUM_CPUS`` (the node's resources), else
+    the machine's."""
+    return max(1, int(float(os.environ.get("CITYWEB_NUM_CPUS", os.cpu_count() or 1))))
+
+
+def _map_chunk(fn, chunk: list) -> list:
+    return [fn(x) for x in chunk]
+
+
+def parallel_map(fn: typing.Callable, items: list) -> list:
+    """``[fn(x) for x in items]``, in order, spread over CPUs: as Ray tasks over chunks when this
+    process runs inside a Ray graph (the cluster's free CPUs, not only this node's), else over a
+    process pool of ``task_cpus()``; serially when there are too few items to pay for a task
+    (``MIN_ITEMS_PER_TASK`` each). ``fn`` must be a module-level function."""
+    items = list(items)
+    ray = sys.modules.get("ray")
+    on_ray = ray is not None and ray.is_initialized()
+    cpus = int(ray.cluster_resources().get("CPU", 1)) if on_ray else task_cpus()
+    n = max(1, min(cpus, len(items) // MIN_ITEMS_PER_TASK))
+    if n == 1:
+        return _map_chunk(fn, items)
+    chunks = [items[a::n] for a in range(n)]
+    if on_ray:
+        task = ray.remote(num_cpus=1)(_map_chunk)
+        parts = ray.get([task.remote(fn, c) for c in chunks])
+    else:
+        import concurrent.futures
+        import multiprocessing
+
+        with concurrent.futures.ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("fork")) as ex:
+            parts = list(ex.map(_map_chunk, [fn] * n, chunks))
+    out = [None] * len(items)
+    for a, part in enumerate(parts):
+        out[a::n] = part
+    return out
+
+
 def cli_result(body: typing.Callable[[], dict]) -> int:
     """Run a stage CLI's body: its metrics as one JSON line and exit 0, or ``error: <line>`` on
     stderr and exit 2 for bad input."""

@@ -70,7 +70,7 @@ import torch
 
 from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
                             describe, doc, empty_output, load_recipe, need, read_json, to_dict)
-from workers.rays import BlockMasks, NearBounds, PixelRays, evaluate_cut, make_view, viewer_scale
+from workers.rays import BlockMasks, NearBounds, PixelRays, cache_pixels, check_cache, evaluate_cut, make_view, viewer_scale
 from workers.submodel import (Log, configure, freeze, inputs_digest, level_schedule, load_block_model,
                               load_checkpoint, lr_schedule, mlp_meta, parse_models, partition_keys, placed,
                               save_checkpoint, submodel_folder, write_submodel)
@@ -116,9 +116,13 @@ class Recipe:
     eval_max_views: int = doc("held-out views per evaluation (0: all the block's)", 0)
     eval_lod: bool = doc("also evaluate from the distance at which the viewer uses this level", True)
     ckpt_every: int = doc("steps between checkpoints (0: none)", 100)
+    pixel_cache_mb: float = doc("host memory for the stage's training pixels (7 bytes each: index and "
+                                "colour; rays are built per batch): with more pixels, a uniform random "
+                                "subset that fits (seeded); must hold one batch", 4096.0)
     seed: int = doc("random seed (rays, jitter, points)", 0)
 
     def validate(self) -> None:
+        check_cache(self, self.rays_per_batch, "rays_per_batch")
         need(self, self.steps >= 1, "steps", "at least 1")
         need(self, self.rays_per_batch >= 1, "rays_per_batch", "at least 1")
         need(self, self.target_pool >= 0, "target_pool", ">= 0")
@@ -293,7 +297,7 @@ class Distiller:
         self.near = NearBounds(self.scene)
         block_masks = BlockMasks(inputs["partition"], b.id)
         self.rays = PixelRays.from_masks(self.scene, list(b.cameras), lambda k: block_masks.get(k, self.scene.cameras[k]),
-                                         self.near)
+                                         self.near, limit=cache_pixels(recipe.pixel_cache_mb), seed=recipe.seed)
         if len(self.rays) == 0:
             raise BadInput(f"{Path(inputs['partition']) / 'masks' / (b.id + '.npz')}: block {b.id!r} has no "
                            "training pixels")

@@ -16,6 +16,13 @@ rays do so; those are the cameras that *see* the block. With ``far_rays``, a ray
 passes through no prism of the level (sky above the footprint) also trains the outer block that owns
 its far end, whose contracted far field must explain it.
 
+Cost. Those rules are not evaluated pixel by pixel: a prism's pixels form one interval per image row
+(it is convex), found from its projected outline with the exact ray test only on the columns within
+two pixels of it (:func:`box_spans`), and the far rays per row from the columns no prism covers
+(:func:`far_pieces`). A block's pixels are stored as runs ``[row, c0, c1]`` per camera, so the
+artifact and the time grow with the image rows, not the pixels; the cameras are spread over CPUs
+(``workers.common.parallel_map``: Ray tasks inside a Ray graph, a process pool standalone).
+
 Min cameras. A level-0 block seen by fewer than ``min_cameras`` training cameras is merged into the
 full-edge neighbour with the most cameras (so every block stays a rectangle of cells, and, when there
 are levels of detail, inside one 2x2 group of the next level so the quadtree stays a tree), repeatedly;
@@ -46,13 +53,14 @@ from typing import Literal
 
 import numpy as np
 
+from citymath.projection import runs_to_mask
 from workers.common import (BadInput, Checkpointer, add_recipe_args, check_inputs, cli_result, describe, doc,
-                            load_recipe, read_json, staged, to_dict, write_json)
+                            load_recipe, parallel_map, read_json, staged, to_dict, write_json)
 from workers.ingest import Scene
 
 STAGE = "partition"
-VERSION = 1
-PARTITION_FORMAT = "cityweb.partition/1"
+VERSION = 2
+PARTITION_FORMAT = "cityweb.partition/2"
 _CHUNK = 1 << 16  # rays per vectorized prism test
 
 
@@ -239,14 +247,17 @@ class Partition:
         ids = np.array([b.id for b in self.blocks] + [""], dtype=object)
         return ids[k]
 
+    def owner_table(self, level: int) -> np.ndarray:
+        """(nx, ny) index into ``blocks`` of the block owning each cell of ``level`` (-1: dropped)."""
+        return self._tables[level]
+
     def mask(self, block_id: str, camera: int) -> np.ndarray:
         """Boolean HxW mask of the pixels of scene camera ``camera`` that train (or evaluate) the block."""
         if self.root is None:
             raise ValueError("partition has no folder")
         w, h = self.meta["image_sizes"][camera]
         with np.load(self.root / "masks" / f"{block_id}.npz", allow_pickle=False) as z:
-            bits = z[f"cam_{camera}"]
-        return np.unpackbits(bits, count=w * h).astype(bool).reshape(h, w)
+            return runs_to_mask(z[f"cam_{camera}"], h, w)
 
     def summary(self) -> str:
         g = self.meta.get("grid", [self.levels[0].nx, self.levels[0].ny])
@@ -300,6 +311,154 @@ def prism_hits(o: np.ndarray, d: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return out
 
 
+def pixel_dirs(cam, cols: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """(N, 3) float64 directions (z_cam = 1) of pixels (cols, rows) of ``cam``, by the formula and
+    pixel centres of ``Camera.rays(normalize=False)``."""
+    xc = (np.asarray(cols, dtype=np.float64) + 0.5 - cam.cx) / cam.fx
+    yc = (np.asarray(rows, dtype=np.float64) + 0.5 - cam.cy) / cam.fy
+    return np.stack([xc, yc, np.ones_like(xc)], axis=-1) @ cam.c2w[:, :3].T
+
+
+def _ragged(starts: np.ndarray, ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(row, column) of every column in [starts[j], ends[j]) of every row j."""
+    n = np.maximum(ends - starts, 0)
+    rows = np.repeat(np.arange(len(n)), n)
+    first = np.cumsum(n) - n
+    return rows, starts[rows] + (np.arange(len(rows)) - first[rows])
+
+
+def _on_surface(c: np.ndarray, box: np.ndarray, rel: float = 1e-6) -> bool:
+    """Whether point ``c`` lies within ``rel`` (relative to its coordinates) of the box's surface."""
+    tol = rel * (1.0 + float(np.max(np.abs(c))))
+    lo, hi = box[0::2], box[1::2]
+    within = (c >= lo - tol) & (c <= hi + tol)
+    near = (np.abs(c - lo) <= tol) | (np.abs(c - hi) <= tol)
+    return bool(np.all(within) and np.any(near))
+
+
+def box_spans(cam, boxes: np.ndarray, delta: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi), each (B, H) int64: the pixels of row j of ``cam`` whose ray crosses box b
+    (``prism_hits``) are columns [lo[b, j], hi[b, j]) (both 0 where none).
+
+    A convex box is one interval per row; the box's projected outline (``citymath.projection``) says
+    which columns are certainly inside, and only the columns within ``delta`` pixels of the outline
+    get the exact ray test: the cost grows with the outline, not with the pixels."""
+    from citymath.projection import box_image_hull, row_bands
+
+    H, W = cam.height, cam.width
+    R = np.asarray(cam.c2w, dtype=np.float64)[:, :3]
+    lo = np.zeros((len(boxes), H), dtype=np.int64)
+    hi = np.zeros((len(boxes), H), dtype=np.int64)
+    for b, box in enumerate(np.asarray(boxes, dtype=np.float64).reshape(-1, 6)):
+        if _on_surface(cam.center, box):  # the outline degenerates there: every pixel is in doubt
+            c0, c1 = np.zeros(H, dtype=np.int64), np.full(H, W, dtype=np.int64)
+            s0 = s1 = c0
+        else:
+            hull = box_image_hull(box, cam.center, R, cam.fx, cam.fy, cam.cx, cam.cy, W, H)
+            c0, c1, s0, s1 = row_bands(hull, H, W, delta)
+        ra, ca = _ragged(c0, s0)
+        rb, cb = _ragged(s1, c1)
+        rows, cols = np.concatenate([ra, rb]), np.concatenate([ca, cb])
+        hit = prism_hits(cam.center, pixel_dirs(cam, cols, rows), box[None])[:, 0]
+        l = np.where(s1 > s0, s0, W)
+        h = np.where(s1 > s0, s1, 0)
+        np.minimum.at(l, rows[hit], cols[hit])
+        np.maximum.at(h, rows[hit], cols[hit] + 1)
+        some = h > l
+        lo[b], hi[b] = np.where(some, l, 0), np.where(some, h, 0)
+    return lo, hi
+
+
+def _span_counts(job) -> list[int]:
+    cam, boxes = job
+    lo, hi = box_spans(cam, boxes)
+    return (hi - lo).sum(1).tolist()
+
+
+def _gaps(lo: np.ndarray, hi: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """(H, B + 1) column intervals [g0, g1) of each row that no span [lo[b], hi[b]) covers (g1 <= g0:
+    none): sort the spans by start, and a gap opens where a start passes the furthest end so far."""
+    empty = hi <= lo
+    a = np.where(empty, width, lo).T
+    b = np.where(empty, width, hi).T
+    order = np.argsort(a, axis=1, kind="stable")
+    a, b = np.take_along_axis(a, order, 1), np.take_along_axis(b, order, 1)
+    reach = np.maximum.accumulate(b, axis=1)
+    H = a.shape[0]
+    g0 = np.concatenate([np.zeros((H, 1), dtype=np.int64), reach], 1)
+    g1 = np.concatenate([a, np.full((H, 1), width, dtype=np.int64)], 1)
+    return g0, g1
+
+
+def _sign_breaks(cam, axis: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per row j: (k0, k1, first, last): the ray direction's component ``axis`` has the sign ``first``
+    on columns [0, k0), is 0 on [k0, k1) and has the sign ``last`` on [k1, W). Along a row the
+    component is affine in the column, so it changes sign once; the column is found from the line and
+    confirmed with the exact directions of the columns around it."""
+    H, W = cam.height, cam.width
+    rows = np.arange(H)
+    first = np.sign(pixel_dirs(cam, np.zeros(H), rows)[:, axis])
+    last = np.sign(pixel_dirs(cam, np.full(H, W - 1), rows)[:, axis])
+    k0 = np.where((first == last) & (first == 0), 0, W)
+    k1 = np.full(H, W)
+    turn = np.flatnonzero(first != last)
+    if len(turn):
+        R = cam.c2w[:, :3]
+        yc = (turn + 0.5 - cam.cy) / cam.fy
+        with np.errstate(divide="ignore", invalid="ignore"):
+            col = (-(R[axis, 1] * yc + R[axis, 2]) / R[axis, 0]) * cam.fx + cam.cx - 0.5
+        win = np.clip(np.floor(np.nan_to_num(col, nan=0.0, posinf=W, neginf=0))[:, None].astype(np.int64)
+                      + np.arange(-3, 5)[None, :], 0, W - 1)
+        sg = np.sign(pixel_dirs(cam, win.ravel(), np.repeat(turn, win.shape[1]))[:, axis]).reshape(win.shape)
+        f, l = first[turn, None], last[turn, None]
+        bad = ~((sg[:, 0] == f[:, 0]) & (sg[:, -1] == l[:, 0]))
+        for a in np.flatnonzero(bad):  # the line missed the window: this row column by column
+            j = turn[a]
+            s = np.sign(pixel_dirs(cam, np.arange(W), np.full(W, j))[:, axis])
+            k0[j], k1[j] = int(np.argmax(s != first[j])), int(np.argmax(s == last[j]))
+        ok = ~bad
+        n0 = np.argmax(sg != f, axis=1)
+        n1 = np.argmax(sg == l, axis=1)
+        k0[turn[ok]] = win[ok, n0[ok]]
+        k1[turn[ok]] = win[ok, n1[ok]]
+    return k0, k1, first, last
+
+
+def far_pieces(cam, lo: np.ndarray, hi: np.ndarray, level: Level, table: np.ndarray):
+    """The far rays of ``cam`` on one level: pixels whose ray crosses no prism of the level (no span of
+    ``lo``/``hi``), each owned by the outer block its far end lies in (the level's last column or row
+    the direction points to, the camera's own where that component is 0). Returns (rows, c0, c1,
+    owner): runs of columns [c0, c1) of row ``rows`` and the block index owning them (-1: dropped)."""
+    H, W = cam.height, cam.width
+    g0, g1 = _gaps(lo, hi, W)
+    ic = int(np.clip(np.searchsorted(level.edges(0)[1:-1], cam.center[0], side="right"), 0, level.nx - 1))
+    jc = int(np.clip(np.searchsorted(level.edges(1)[1:-1], cam.center[1], side="right"), 0, level.ny - 1))
+    kx0, kx1, xf, xl = _sign_breaks(cam, 0)
+    ky0, ky1, yf, yl = _sign_breaks(cam, 1)
+    cuts = np.sort(np.stack([np.zeros(H, dtype=np.int64), kx0, kx1, ky0, ky1, np.full(H, W)], 1), axis=1)
+    p0, p1 = cuts[:, :-1], cuts[:, 1:]  # (H, 5) pieces of constant direction signs
+    sx = np.where(p0 < kx0[:, None], xf[:, None], np.where(p0 < kx1[:, None], 0, xl[:, None]))
+    sy = np.where(p0 < ky0[:, None], yf[:, None], np.where(p0 < ky1[:, None], 0, yl[:, None]))
+    fi = np.where(sx > 0, level.nx - 1, np.where(sx < 0, 0, ic))
+    fj = np.where(sy > 0, level.ny - 1, np.where(sy < 0, 0, jc))
+    owner = table[fi, fj]
+    a = np.maximum(p0[:, :, None], g0[:, None, :])
+    b = np.minimum(p1[:, :, None], g1[:, None, :])
+    j, p, _ = np.nonzero(b > a)
+    keep = b > a
+    return j, a[keep], b[keep], owner[j, p]
+
+
+def _camera_assignment(job) -> list[tuple]:
+    """Per level: the prism spans of every block of the level in camera ``cam`` and its far pieces."""
+    cam, specs, far_rays = job
+    out = []
+    for boxes, level, table in specs:
+        lo, hi = box_spans(cam, boxes)
+        out.append((lo, hi, far_pieces(cam, lo, hi, level, table) if far_rays else None))
+    return out
+
+
 def _weighted_quantile(v: np.ndarray, w: np.ndarray, q: float) -> float:
     order = np.argsort(v)
     v, w = v[order], w[order].astype(np.float64)
@@ -325,7 +484,6 @@ class _Builder:
         self.P = scene.points
         self.z_default = (float(scene.bounds["min"][2]), float(scene.bounds["max"][2])) if scene.bounds else (
             float(np.min(self.P[:, 2])), float(np.max(self.P[:, 2])))
-        self._rays: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def geo(self, level: int, span: tuple[int, int, int, int]) -> _Geo:
         lv, r = self.levels[level], self.recipe
@@ -354,21 +512,12 @@ class _Builder:
         zr = (zlo - pad, zhi + pad)
         return _Geo(level, span, cell, owned, np.array(box + list(zr)), zr)
 
-    def rays(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        if k not in self._rays:
-            cam = self.scene.cameras[k]
-            o, d = cam.rays(normalize=False)
-            self._rays = {k: (cam.center, d.reshape(-1, 3))}  # keep one camera at a time
-        return self._rays[k]
-
     def seen_counts(self, cams: list[int], geos: list[_Geo]) -> np.ndarray:
         """(len(cams), len(geos)) number of each camera's rays through each prism."""
         boxes = np.array([g.prism for g in geos]).reshape(-1, 6)
-        out = np.zeros((len(cams), len(geos)), dtype=np.int64)
-        for a, k in enumerate(cams):
-            o, d = self.rays(k)
-            out[a] = prism_hits(o, d, boxes).sum(0)
-        return out
+        jobs = [(self.scene.cameras[k], boxes) for k in cams]
+        counts = parallel_map(_span_counts, jobs)
+        return np.array(counts, dtype=np.int64).reshape(len(cams), len(geos))
 
 
 def _footprint(scene: Scene, recipe: Recipe) -> tuple[np.ndarray, np.ndarray]:
@@ -454,7 +603,7 @@ def _bid(level: int, i: int, j: int) -> str:
 
 
 def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer | None = None) -> dict:
-    """Cut ``inputs["scene"]`` into blocks and levels; write partition.json and masks/ into ``out``."""
+    """Cut ``inputs["scene"]`` into blocks and levels; write partition.json and masks/ (pixel runs) into ``out``."""
     check_inputs(inputs, "partition", ["scene"])
     scene = Scene.load(inputs["scene"])
     r = recipe
@@ -651,57 +800,56 @@ def _blocks(final: list[tuple[str, _Geo]], children: dict[str, list[str]]) -> li
 
 
 def _assign_rays(r: Recipe, B: _Builder, cams, cameras: list[int], part: Partition, by_level: list[list[int]],
-                 boxes: list[np.ndarray], masks: Path) -> tuple[int, int]:
-    """Ray assignment of every block, every camera: the masks streamed into one npz per block under
-    ``masks``, and each block's cameras, rays and best view size (``view_px``) filled in. Returns the
-    training pixels and those no level-0 block trains."""
+                 boxes: list[np.ndarray], runs: Path) -> tuple[int, int]:
+    """Ray assignment of every block, every camera (cameras in parallel, ``parallel_map``): each
+    block's pixel runs streamed into one npz per block under ``runs``, and each block's cameras, rays
+    and best view size (``view_px``) filled in. Returns the training pixels and those no level-0
+    block trains."""
     blocks, levels, min_rays = part.blocks, part.levels, r.min_rays_per_camera
     total_px = unassigned_px = 0
     seen_px = np.zeros(len(blocks))  # best view size (level 0 check)
-    masks.mkdir()
-    writers = [_NpzWriter(masks / f"{b.id}.npz") for b in blocks]
+    specs = [(boxes[l], levels[l], part.owner_table(l)) for l in range(len(by_level))]
+    results = parallel_map(_camera_assignment, [(cams[k], specs, r.far_rays) for k in cameras])
+    runs.mkdir()
+    writers = [_NpzWriter(runs / f"{b.id}.npz") for b in blocks]
     try:
-        for k in cameras:
+        for k, per_level in zip(cameras, results):
             cam = cams[k]
-            o, d = B.rays(k)
             is_train = cam.split == "train"
-            assigned0 = None
             for l, ks in enumerate(by_level):
-                lv = levels[l]
-                hit = prism_hits(o, d, boxes[l])
-                cnt = hit.sum(0)
-                far_owner = None
-                if r.far_rays:
-                    nohit = ~hit.any(1)
-                    ic = int(np.clip(np.searchsorted(lv.edges(0)[1:-1], o[0], side="right"), 0, lv.nx - 1))
-                    jc = int(np.clip(np.searchsorted(lv.edges(1)[1:-1], o[1], side="right"), 0, lv.ny - 1))
-                    fi = np.where(d[:, 0] > 0, lv.nx - 1, np.where(d[:, 0] < 0, 0, ic))
-                    fj = np.where(d[:, 1] > 0, lv.ny - 1, np.where(d[:, 1] < 0, 0, jc))
-                    far_owner = np.where(nohit, part._tables[l][fi, fj], -1)
-                level_assigned = np.zeros(len(d), dtype=bool)
-                for a, bk in enumerate(ks):
-                    if cnt[a] < min_rays:
-                        continue
-                    m = hit[:, a] if far_owner is None else hit[:, a] | (far_owner == bk)
-                    level_assigned |= m
-                    writers[bk].add(f"cam_{k}", np.packbits(m))
+                lo, hi, far = per_level[l]
+                cnt = (hi - lo).sum(1)
+                taken = [a for a in range(len(ks)) if cnt[a] >= min_rays]
+                far_px = 0
+                for a in taken:
+                    bk = ks[a]
+                    j = np.flatnonzero(hi[a] > lo[a])
+                    rr = [np.stack([j, lo[a, j], hi[a, j]], 1)]
+                    if far is not None:
+                        fj, f0, f1, owner = far
+                        mine = owner == bk
+                        rr.append(np.stack([fj[mine], f0[mine], f1[mine]], 1))
+                        far_px += int((f1[mine] - f0[mine]).sum())
+                    run = np.concatenate(rr).astype(np.int32)
+                    run = run[np.lexsort((run[:, 1], run[:, 0]))]
+                    writers[bk].add(f"cam_{k}", run)
                     b = blocks[bk]
                     if is_train:
-                        n = int(m.sum())
+                        n = int((run[:, 2] - run[:, 1]).sum())
                         b.cameras.append(k)
                         b.camera_rays.append(n)
                         b.n_rays += n
-                        dist = float(np.linalg.norm(np.asarray(b.center) - o))
+                        dist = float(np.linalg.norm(np.asarray(b.center) - cam.center))
                         x0, x1, y0, y1 = b.cell
                         px = math.sqrt(cam.fx * cam.fy) * math.sqrt((x1 - x0) * (y1 - y0)) / max(dist, 1e-300)
                         seen_px[bk] = max(seen_px[bk], px)
                     else:
                         b.eval_cameras.append(k)
-                if l == 0:
-                    assigned0 = level_assigned
-            if is_train:
-                total_px += len(d)
-                unassigned_px += int(np.count_nonzero(~assigned0))
+                if l == 0 and is_train:
+                    g0, g1 = _gaps(lo[taken], hi[taken], cam.width)
+                    free = int(np.maximum(g1 - g0, 0).sum())
+                    total_px += cam.width * cam.height
+                    unassigned_px += free - far_px
     finally:
         for w in writers:
             w.close()
@@ -713,7 +861,7 @@ def _assign_rays(r: Recipe, B: _Builder, cams, cameras: list[int], part: Partiti
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m workers.partition", formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Cut an ingested scene into ground-plane blocks and LOD levels with per-pixel ray masks.",
+        description="Cut an ingested scene into ground-plane blocks and LOD levels, with each block's pixels per camera (row runs).",
         epilog="recipe keys:\n" + describe(Recipe, "  "))
     ap.add_argument("--scene", required=True, help="scene folder (written by ingest)")
     ap.add_argument("--out", required=True, help="output folder (created; must be empty)")

@@ -1,7 +1,7 @@
 """Rays from the photos, as the training stages use them (docs/design.md §6.6, §7).
 
-- :class:`BlockMasks`: a block's pixel masks (the partition's ``masks/<id>.npz``, one packed bit
-  array ``cam_<k>`` per camera: the pixels whose ray trains or evaluates the block);
+- :class:`BlockMasks`: a block's pixel masks (the partition's ``masks/<id>.npz``, per camera ``cam_<k>``
+  the runs ``[row, c0, c1]`` of pixels whose ray trains or evaluates the block; ``citymath.projection.runs_to_mask``);
 - :func:`to_local`: world -> block-local coordinates (docs/design.md §3.2: float64 subtraction first);
 - :func:`sparse_depth_targets`: per pixel the distance of the visible sparse point there, and the
   camera's near bound (0.8 x the distance of the nearest one: no floaters in front of the lens);
@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from citymath.projection import runs_to_mask
 from workers.common import BadInput
 
 
@@ -49,11 +50,10 @@ class BlockMasks:
         key = f"cam_{k}"
         if key not in self.packed:
             raise BadInput(f"{self.path}: no mask {key!r} for camera {cam.name}")
-        h, w = cam.height, cam.width
-        bits = np.unpackbits(np.asarray(self.packed[key], dtype=np.uint8))
-        if bits.size < h * w:
-            raise BadInput(f"{self.path}:{key}: mask has {bits.size} bits, expected {h * w} ({w}x{h} pixels)")
-        return bits[: h * w].astype(bool).reshape(h, w)
+        try:
+            return runs_to_mask(self.packed[key], cam.height, cam.width)
+        except ValueError as e:
+            raise BadInput(f"{self.path}:{key}: {e}") from None
 
 
 def to_local(x: np.ndarray, center: np.ndarray, scale: float) -> np.ndarray:
@@ -142,6 +142,23 @@ class RaySet:
         return int(self.o.shape[0])
 
 
+#: bytes a training pixel takes in :class:`PixelRays` (int32 pixel index, uint8 RGB)
+PIXEL_BYTES = 7
+
+
+def cache_pixels(cache_mb: float) -> int:
+    """How many training pixels a stage's ``pixel_cache_mb`` holds (:data:`PIXEL_BYTES` each)."""
+    return int(cache_mb * 1e6 // PIXEL_BYTES)
+
+
+def check_cache(recipe, batch: int, batch_key: str) -> None:
+    """A recipe's ``validate`` check: its ``pixel_cache_mb`` holds at least one batch of rays."""
+    if cache_pixels(recipe.pixel_cache_mb) < batch:
+        raise BadInput(f"pixel_cache_mb: {recipe.pixel_cache_mb:g} MB holds {cache_pixels(recipe.pixel_cache_mb)} "
+                       f"training pixels, fewer than one batch ({batch_key} {batch} x {PIXEL_BYTES} bytes = "
+                       f"{batch * PIXEL_BYTES / 1e6:.3g} MB)")
+
+
 class PixelRays:
     """Training pixels of some cameras, held compactly; their rays are built per batch.
 
@@ -164,17 +181,30 @@ class PixelRays:
         return int(self.pix.shape[0])
 
     @classmethod
-    def from_masks(cls, scene, cameras: list[int], mask, near) -> "PixelRays":
+    def from_masks(cls, scene, cameras: list[int], mask, near, limit: int | None = None,
+                   seed: int = 0) -> "PixelRays":
         """The pixels of ``mask(k)`` (bool HxW, or None: no pixel) of the scene's ``cameras``;
         ``near(k)`` each camera's near bound. One mask and one photo at a time, into storage sized
-        up front (a mask is asked for twice: to count, then to fill)."""
+        up front (a mask is asked for twice: to count, then to fill).
+
+        ``limit``: hold at most that many pixels (a stage's cache budget, :func:`cache_pixels`): with
+        more, a uniform random subset of exactly ``limit`` (seeded; each camera's share
+        hypergeometric, its pixels in image order), which batches drawn over a stage's few thousand
+        steps cannot tell from the whole set."""
         n = {k: 0 if (m := mask(k)) is None else int(np.count_nonzero(m)) for k in cameras}
         ks = [k for k in cameras if n[k]]
-        starts = np.concatenate([[0], np.cumsum([n[k] for k in ks], dtype=np.int64)])
+        counts = np.array([n[k] for k in ks], dtype=np.int64)
+        rng = None
+        if limit is not None and counts.sum() > limit:
+            rng = np.random.default_rng(seed)
+            counts = rng.multivariate_hypergeometric(counts, int(limit), method="marginals")
+        starts = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)])
         pix = np.empty(int(starts[-1]), dtype=np.int32)
         rgb8 = np.empty((int(starts[-1]), 3), dtype=np.uint8)
         for a, k in enumerate(ks):
             flat = np.flatnonzero(mask(k).reshape(-1))
+            if rng is not None:
+                flat = np.sort(rng.choice(flat, size=int(counts[a]), replace=False))
             pix[starts[a]:starts[a + 1]] = flat
             rgb8[starts[a]:starts[a + 1]] = photo_u8(scene.cameras[k]).reshape(-1, 3)[flat]
         return cls([scene.cameras[k] for k in ks], torch.from_numpy(starts), torch.from_numpy(pix),

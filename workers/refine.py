@@ -76,7 +76,8 @@ import torch
 from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
                             describe, doc, empty_output, load_recipe, need, read_json, save_tensors, to_dict,
                             write_json)
-from workers.rays import BlockMasks, NearBounds, PixelRays, View, evaluate_cut, make_view, viewer_scale, z_slab
+from workers.rays import (BlockMasks, NearBounds, PixelRays, View, cache_pixels, check_cache, evaluate_cut, make_view,
+                          viewer_scale, z_slab)
 from workers.submodel import (Log, configure, freeze, inputs_digest, load_block_model, load_checkpoint,
                               parse_models, partition_keys, placed, save_checkpoint, submodel_folder, write_submodel)
 
@@ -126,9 +127,13 @@ class Recipe:
                                  "lattice (MERF trains so): what bake stores is then what was refined "
                                  "(the continuous fields lose 2-5 dB in the bake; phase 2 costs ~8x)", True)
     ckpt_every: int = doc("phase-2 steps between checkpoints (0: none)", 100)
+    pixel_cache_mb: float = doc("host memory for the stage's training pixels (7 bytes each: index and "
+                                "colour; rays are built per batch): with more pixels, a uniform random "
+                                "subset that fits (seeded); must hold one batch", 4096.0)
     seed: int = doc("random seed (rays, jitter, backgrounds)", 0)
 
     def validate(self) -> None:
+        check_cache(self, self.rays_per_batch, "rays_per_batch")
         need(self, self.mlp_steps >= 0, "mlp_steps", ">= 0")
         need(self, self.mlp_pool >= 1, "mlp_pool", ">= 1")
         need(self, self.mlp_batch >= 1, "mlp_batch", ">= 1")
@@ -235,7 +240,8 @@ class Refiner:
                     m = mk if m is None else (m | mk)
             return m
 
-        self.rays = PixelRays.from_masks(self.scene, train, mask, self.near)
+        self.rays = PixelRays.from_masks(self.scene, train, mask, self.near,
+                                         limit=cache_pixels(recipe.pixel_cache_mb), seed=recipe.seed)
         if len(self.rays) == 0:
             raise BadInput(f"{Path(inputs['partition']) / 'masks'}: no training pixel in any level-0 block")
         evals = [k for k, c in enumerate(self.scene.cameras) if c.split == "eval"]

@@ -64,7 +64,7 @@ import torch
 
 from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
                             describe, doc, empty_output, load_recipe, need, to_dict)
-from workers.rays import BlockMasks, PixelRays, RaySet, sparse_depth_targets, to_local
+from workers.rays import BlockMasks, PixelRays, RaySet, cache_pixels, check_cache, sparse_depth_targets, to_local
 from workers.submodel import (Log, adam_tensors, configure, level_schedule, lr_schedule, read_log, read_state,
                               recipe_digest, restore_adam, save_state, write_submodel)
 
@@ -142,9 +142,13 @@ class Recipe:
     eval_max_views: int = doc("held-out views used per evaluation (0: all)", 0)
     lpips: bool = doc("compute LPIPS (AlexNet) at evaluations", True)
     ckpt_every: int = doc("steps between checkpoints (0: none)", 200)
+    pixel_cache_mb: float = doc("host memory for the stage's training pixels (7 bytes each: index and "
+                                "colour; rays are built per batch): with more pixels, a uniform random "
+                                "subset that fits (seeded); must hold one batch", 4096.0)
     seed: int = doc("random seed (rays, jitter, backgrounds, initialization)", 0)
 
     def validate(self) -> None:
+        check_cache(self, self.rays_per_batch, "rays_per_batch")
         need(self, self.steps >= 1, "steps", "at least 1")
         need(self, self.rays_per_batch >= 1, "rays_per_batch", "at least 1")
         need(self, self.samples >= 8, "samples", "at least 8")
@@ -296,22 +300,29 @@ def load_block(scene_dir: Path, partition_dir: Path, block_id: str, recipe: Reci
     core_cell = 4.0 / recipe.occupancy_resolution
     heights = HeightField(pts_local, ground_local, 2 * core_cell)
     cams = scene.cameras
-    near_of, dep_idx, dep_t, offset = {}, [], [], 0
+    near_of, depth_at = {}, {}  # per camera: near bound, (sorted pixel index, distance) of its sparse depth
     for ci in info.cameras:
         cam = _camera(cams, ci, partition_dir, block_id)
-        m = masks.get(ci, cam)
+        m = masks.get(ci, cam).reshape(-1)
         if not m.any():
             continue
         dep, near = sparse_depth_targets(pts_local, cam, info.center, info.scale, heights, clearance=core_cell)
         near_of[ci] = near / info.scale
-        dm = dep[m]
-        has = np.flatnonzero(np.isfinite(dm))
-        dep_idx.append(offset + has)
-        dep_t.append(dm[has])
-        offset += int(m.sum())
+        flat = np.flatnonzero(m & np.isfinite(dep.reshape(-1)))
+        depth_at[ci] = (flat, dep.reshape(-1)[flat])
     if not near_of:
         raise BadInput(f"{masks.path}: block {block_id!r} has no training pixels")
-    pixels = PixelRays.from_masks(scene, list(near_of), lambda k: masks.get(k, cams[k]), near_of.__getitem__)
+    pixels = PixelRays.from_masks(scene, list(near_of), lambda k: masks.get(k, cams[k]), near_of.__getitem__,
+                                  limit=cache_pixels(recipe.pixel_cache_mb), seed=recipe.seed)
+    dep_idx, dep_t = [], []
+    for a, ci in enumerate(near_of):  # the held pixels that have a sparse depth target (slot a: camera ci)
+        flat, t = depth_at[ci]
+        s0, s1 = int(pixels.starts[a]), int(pixels.starts[a + 1])
+        held = pixels.pix[s0:s1].numpy()
+        pos = np.minimum(np.searchsorted(held, flat), max(len(held) - 1, 0))
+        ok = held[pos] == flat
+        dep_idx.append(s0 + pos[ok])
+        dep_t.append(t[ok])
     idx = torch.from_numpy(np.concatenate(dep_idx).astype(np.int64))
     depth_s = torch.zeros(len(idx))
     if len(idx):
