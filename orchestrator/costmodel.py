@@ -96,31 +96,35 @@ RAY_MULTIPLICITY_2X2 = 1.93
 PIXEL_BYTES = 7              # workers.rays.PixelRays: int32 pixel index, uint8 RGB (rays built per batch),
                              # at most a stage's pixel_cache_mb (a uniform subset beyond it)
 CUDA_CONTEXT_GB = 1.5        # CUDA context + torch allocator slack (typical for torch 2.x)
-HOST_RUNTIME_GB = 3.0        # python, torch, ray worker, image decode buffers
+HOST_RUNTIME_GB = 0.6        # a task process: python, numpy, torch, the ray worker (measured: the
+                             # light stages peak at 0.44-0.85 GB on toycity, docs/benchmarks.md)
 ALLOCATOR_FACTOR = 1.2       # caching allocator fragmentation over the live-tensor sum
 STORE_BYTES_PER_S = 0.5e9    # checkpoint hashing (one core) + write to a shared file system / S3
 SETUP_RAYS_PER_S = 1.0e5     # loading a block's rays (masks, images, sparse depth): toycity's
                              # 363k rays took 3.4 CPU s (measured with the throughput above)
-DECODE_PIXELS_PER_S = 50e6   # PNG/JPEG decode per core (libpng / libjpeg-turbo order of magnitude)
+DECODE_PIXELS_PER_S = 30e6   # decode, validate and hash per core (ingest at 640x480: 16.6 MP in 0.7 s)
+INGEST_S_PER_IMAGE = 0.003   # ingest's fixed cost per image (toycity's 54 at 160x120: 0.2 s)
 IMAGE_BYTES_PER_PIXEL = 1.5  # compressed photo bytes per pixel (8-bit RGB at ~2:1)
 PARTITION_BOX_S = 0.45e-3    # partition: one block prism's pixel runs in one camera, fixed part, and
 PARTITION_ROW_S = 1.0e-6     # per image row (outline, band tests); one core, measured on toycity's
                              # prisms at 160x120 .. 5120x3840: 0.58, 0.83, 2.48, 4.28 ms per prism
 EVAL_PIXELS_FRACTION = 0.25  # share of an eval view's pixels that belong to the block
 
-SYNTH_S_PER_RAY = 15e-6      # the procedural city's ray caster: toycity (48 x 160x120, 2x2
-                             # supersampling) took 55.1 s
+SYNTH_S_PER_RAY = 1.8e-6     # the procedural city's ray caster: toycity at 160x120 / 640x480 (2x2
+SYNTH_FIXED_S = 1.5          # supersampling) took 7.8 / 91.6 s
 MACROBLOCK_FRACTION_AT_64 = 0.23  # occupied 8^3 macroblocks at S = 64: measured on the toycity
 # pixels of a block's training views per ray that trains it (the bake renders them all for its
 # occupancy): 806,400 / 390k on toycity's blocks, 1.89M / 0.98M on the town's
 VIEW_PIXELS_PER_BLOCK_RAY = 2.0
                                   # bake (runs/viewer-demo-hires, bake_log.json: 116 / 512);
                                   # surfaces: the fraction falls like 64 / S at higher S
-PACKAGE_FIXED_S = 30.0            # package: manifest, schema check, copying the baked folders
-REFERENCE_RENDER_S_PER_PIXEL = 2e-6  # package's quality report: the CPU reference renderer of the
-                                     # baked assets on every eval view (~0.5 MP/s, assumption)
-VIEWER_CHECK_FIXED_S = 60.0       # viewer_check: Chromium start, block fetch/decode/upload, 3
-                                  # screenshots (toycity: 50-110 s on 2 shared cores, measured)
+PACKAGE_FIXED_S = 6.0             # package: manifest, schema check, copying the baked folders
+PACKAGE_S_PER_VIEW_PIXEL = 6.7e-4 # package's quality report, per pixel of a scored view: the reference
+                                  # renderer of the baked assets and the trained composite, at full
+                                  # and quarter scale (toycity, 2 views: 33 s at 160x120, 444 at 640x480)
+REFERENCE_RENDER_S_PER_PIXEL = 3.3e-4  # one reference render (half the package's pair)
+VIEWER_CHECK_FIXED_S = 150.0      # viewer_check: Chromium start, block fetch/decode/upload, 3
+                                  # screenshots (toycity 155 s, the town 166 s on 2 shared cores)
 GPU_MEMORY_GB = 80.0              # A100 / H100 80 GB (the deploy/ worker groups)
 
 
@@ -452,7 +456,7 @@ def bake_cost(cfg, res, block: BlockLoad) -> dict[str, float]:
 
 def predict(cfg, blocks: list[BlockLoad] | None = None, capture: Capture | None = None,
             n_eval_views: int | None = None, image_size: tuple[int, int] | None = None,
-            plan=None, base=None) -> Prediction:
+            plan=None, base=None, n_offpath_views: int = 0) -> Prediction:
     """The prediction for config ``cfg``; ``blocks`` from the partition when it exists, else from
     ``partition.grid`` and ``capture`` (default: :func:`capture_for`); ``plan`` the expanded plan
     (default: :func:`graph_nodes` for these blocks)."""
@@ -468,6 +472,7 @@ def predict(cfg, blocks: list[BlockLoad] | None = None, capture: Capture | None 
     image_size = image_size or (capture.width, capture.height)
     plan = plan or graph_nodes(cfg, blocks, base)
     wl = _workload(cfg, blocks, capture, from_grid, n_eval_views, image_size)
+    wl.n_offpath = min(n_offpath_views, n_eval_views)
     tasks = [_task(wl, node) for node in plan.nodes]
     stages, warnings = _stage_costs(tasks, cfg.resources, wl.notes_by_stage)
     refine_out = [x["reason"] for x in plan.left_out if x.get("what") == planmod.REFINE]
@@ -482,7 +487,8 @@ def predict_run(cfg, part, scene, plan=None, base=None) -> Prediction:
     gives the blocks, ``scene`` (``workers.ingest.Scene``) the held-out views and the image size."""
     cam = scene.cameras[0]
     return predict(cfg, blocks_from_partition(part), n_eval_views=len(scene.eval),
-                   image_size=(cam.width, cam.height), plan=plan, base=base)
+                   image_size=(cam.width, cam.height), plan=plan, base=base,
+                   n_offpath_views=len(scene.eval_offpath))
 
 @dataclass
 class _Workload:
@@ -505,6 +511,7 @@ class _Workload:
     big: dict[str, float]                # the longest train_cost: the stage's note and constants
     memo: dict[tuple, dict[str, float]]  # see _memo
     notes_by_stage: dict[str, Any] = field(default_factory=dict)
+    n_offpath: int = 0                   # held-out views off the capture path (of n_eval_views)
 
 
 def _workload(cfg, blocks: list[BlockLoad], capture: Capture, from_grid: bool, n_eval_views: int,
@@ -549,12 +556,12 @@ def _task(wl: _Workload, node) -> Task:
 def _synth_cost(wl: _Workload, node) -> tuple[float, float, float]:
     sr = wl.cfg.source.synth
     n = sr.capture.circles * sr.capture.images_per_circle + sr.capture.street_views
-    secs = n * sr.width * sr.height * sr.supersample**2 * SYNTH_S_PER_RAY
+    secs = SYNTH_FIXED_S + n * sr.width * sr.height * sr.supersample**2 * SYNTH_S_PER_RAY
     return secs, HOST_RUNTIME_GB * GB, 0.0
 
 
 def _ingest_cost(wl: _Workload, node) -> tuple[float, float, float]:
-    secs = wl.all_px / DECODE_PIXELS_PER_S + 2 * wl.image_bytes / STORE_BYTES_PER_S + 0.01 * wl.n_img
+    secs = wl.all_px / DECODE_PIXELS_PER_S + 2 * wl.image_bytes / STORE_BYTES_PER_S + INGEST_S_PER_IMAGE * wl.n_img
     host = HOST_RUNTIME_GB * GB + wl.w * wl.h * 4 * 4 * 2
     wl.notes_by_stage[node.stage] = (f"{wl.n_img} images: decode + validate at {DECODE_PIXELS_PER_S / 1e6:.0f} "
                                      f"MP/s, source and scene trees ({wl.image_bytes / GB:.1f} GB each) into the "
@@ -569,7 +576,7 @@ def _partition_cost(wl: _Workload, node) -> tuple[float, float, float]:
     per_box = PARTITION_BOX_S + wl.h * PARTITION_ROW_S
     cpus = max(1, int(node.resources.num_cpus))
     secs = wl.n_img * (len(wl.blocks) + n_l0) * per_box / cpus + wl.n_img * len(wl.blocks) * wl.h * 12 / STORE_BYTES_PER_S
-    host = (HOST_RUNTIME_GB + 2.0) * GB
+    host = HOST_RUNTIME_GB * GB + wl.n_img * len(wl.blocks) * wl.h * 12  # the runs, all in memory
     wl.notes_by_stage[node.stage] = (f"{wl.n_img} cameras x {len(wl.blocks)} block prisms (+{n_l0} cells), "
                                      f"pixel runs per row at {per_box * 1e3:.1f} ms a prism; {cpus} CPU(s)")
     return secs, host, 0.0
@@ -616,8 +623,12 @@ def _bake_cost(wl: _Workload, node) -> tuple[float, float, float]:
 
 
 def _package_cost(wl: _Workload, node) -> tuple[float, float, float]:
-    secs = PACKAGE_FIXED_S + wl.n_eval_views * wl.w * wl.h * REFERENCE_RENDER_S_PER_PIXEL
-    wl.notes_by_stage[node.stage] = f"manifest, copy, reference renders of {wl.n_eval_views} eval views"
+    pr = wl.cfg.package
+    views = (min(wl.n_eval_views - wl.n_offpath, pr.eval_max_views) + min(wl.n_offpath, pr.eval_max_views)
+             if pr.eval_max_views > 0 else 0)
+    px = wl.w * wl.h * pr.eval_scale ** 2 * (1 + 1 / 16)  # full and quarter scale
+    secs = PACKAGE_FIXED_S + views * px * PACKAGE_S_PER_VIEW_PIXEL
+    wl.notes_by_stage[node.stage] = f"manifest, copy, baked and trained renders of {views} eval views"
     return secs, (HOST_RUNTIME_GB + 2.0) * GB, 0.0
 
 

@@ -278,18 +278,18 @@ def test_per_pixel_rule_on_the_demo_city(tmp_path):
 
 def test_partition_over_processes_equals_serial(scene_dir, tmp_path, monkeypatch):
     make_partition(scene_dir, tmp_path / "serial", grid=[3, 2], lod="full")
-    monkeypatch.setattr(common, "MIN_ITEMS_PER_TASK", 4)
+    monkeypatch.setattr(partition, "TASK_WORK_S", 1e-3)
     monkeypatch.setenv("CITYWEB_NUM_CPUS", "2")
     calls = []
     real = common.parallel_map
 
-    def spy(fn, items):
-        calls.append(len(items))
-        return real(fn, items)
+    def spy(fn, items, min_items=None):
+        calls.append((len(items), min_items))
+        return real(fn, items, min_items)
 
     monkeypatch.setattr(partition, "parallel_map", spy)
     make_partition(scene_dir, tmp_path / "pool", grid=[3, 2], lod="full")
-    assert calls and max(calls) >= 8
+    assert calls and max(n for n, _ in calls) >= 8 and all(m == 1 for _, m in calls)
     for a in sorted((tmp_path / "serial").rglob("*.npz")):
         assert a.read_bytes() == (tmp_path / "pool" / a.relative_to(tmp_path / "serial")).read_bytes()
     assert (tmp_path / "serial" / "partition.json").read_text() == (tmp_path / "pool" / "partition.json").read_text()

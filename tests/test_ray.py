@@ -179,6 +179,7 @@ from workers.common import parse
 ray.init(num_cpus=2)
 @ray.remote(num_cpus=1)
 def node():
+    partition.TASK_WORK_S = 1e-3  # tiny images: spread them anyway
     partition.run(parse(partition.Recipe, {recipe!r}, "partition"), {{"scene": {str(tmp_path / "scene")!r}}},
                   {str(tmp_path / "ray")!r})
 ray.get(node.remote())

@@ -326,16 +326,20 @@ def _map_chunk(fn, chunk: list) -> list:
     return [fn(x) for x in chunk]
 
 
-def parallel_map(fn: typing.Callable, items: list) -> list:
+def parallel_map(fn: typing.Callable, items: list, min_items: int | None = None) -> list:
     """``[fn(x) for x in items]``, in order, spread over CPUs: as Ray tasks over chunks when this
     process runs inside a Ray graph (the cluster's free CPUs, not only this node's), else over a
     process pool of ``task_cpus()``; serially when there are too few items to pay for a task
-    (``MIN_ITEMS_PER_TASK`` each). ``fn`` must be a module-level function."""
+    (``min_items`` each, default ``MIN_ITEMS_PER_TASK``: a caller that knows its items are cheap asks
+    for more). ``fn`` must be a module-level function."""
     items = list(items)
     ray = sys.modules.get("ray")
     on_ray = ray is not None and ray.is_initialized()
+    n = max(1, len(items) // max(1, MIN_ITEMS_PER_TASK if min_items is None else min_items))
+    if n == 1:
+        return _map_chunk(fn, items)
     cpus = int(ray.cluster_resources().get("CPU", 1)) if on_ray else task_cpus()
-    n = max(1, min(cpus, len(items) // MIN_ITEMS_PER_TASK))
+    n = max(1, min(cpus, n))
     if n == 1:
         return _map_chunk(fn, items)
     chunks = [items[a::n] for a in range(n)]

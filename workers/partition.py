@@ -369,6 +369,18 @@ def box_spans(cam, boxes: np.ndarray, delta: float = 2.0) -> tuple[np.ndarray, n
     return lo, hi
 
 
+#: seconds of work a parallel task should get at least (a Ray task or a pool worker starts in ~1 s)
+TASK_WORK_S = 5.0
+
+
+def _cameras_per_task(cams, n_boxes: int) -> int:
+    """Cameras per parallel task: enough for ``TASK_WORK_S`` of box spans, at ~0.45 ms + 1 us per
+    image row a prism (measured, orchestrator/costmodel.py)."""
+    rows = max((c.height for c in cams), default=1)
+    per_camera = max(n_boxes, 1) * (0.45e-3 + 1e-6 * rows)
+    return max(1, math.ceil(TASK_WORK_S / per_camera))
+
+
 def _span_counts(job) -> list[int]:
     cam, boxes = job
     lo, hi = box_spans(cam, boxes)
@@ -516,7 +528,7 @@ class _Builder:
         """(len(cams), len(geos)) number of each camera's rays through each prism."""
         boxes = np.array([g.prism for g in geos]).reshape(-1, 6)
         jobs = [(self.scene.cameras[k], boxes) for k in cams]
-        counts = parallel_map(_span_counts, jobs)
+        counts = parallel_map(_span_counts, jobs, _cameras_per_task(self.scene.cameras, len(boxes)))
         return np.array(counts, dtype=np.int64).reshape(len(cams), len(geos))
 
 
@@ -809,7 +821,9 @@ def _assign_rays(r: Recipe, B: _Builder, cams, cameras: list[int], part: Partiti
     total_px = unassigned_px = 0
     seen_px = np.zeros(len(blocks))  # best view size (level 0 check)
     specs = [(boxes[l], levels[l], part.owner_table(l)) for l in range(len(by_level))]
-    results = parallel_map(_camera_assignment, [(cams[k], specs, r.far_rays) for k in cameras])
+    n_boxes = sum(len(b) for b in boxes)
+    results = parallel_map(_camera_assignment, [(cams[k], specs, r.far_rays) for k in cameras],
+                           _cameras_per_task(cams, n_boxes))
     runs.mkdir()
     writers = [_NpzWriter(runs / f"{b.id}.npz") for b in blocks]
     try:
