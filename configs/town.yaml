@@ -32,7 +32,7 @@ lod:
   steps: 400
 refine:
   mlp_steps: 1000
-  steps: 300
+  steps: 600
 store:
   url: .store
 resources:

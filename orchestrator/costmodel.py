@@ -118,6 +118,9 @@ MACROBLOCK_FRACTION_AT_64 = 0.23  # occupied 8^3 macroblocks at S = 64: measured
 VIEW_PIXELS_PER_BLOCK_RAY = 2.0
                                   # bake (runs/viewer-demo-hires, bake_log.json: 116 / 512);
                                   # surfaces: the fraction falls like 64 / S at higher S
+BAKE_WORKING_GB = 1.0             # bake's working set besides the field and the atlases, not itemized yet
+                                  # (float64 field values on the lattice, the occupancy renders): the
+                                  # demo's level-0 bakes peak at 1.5-1.7 GB, its coarse one at 3.0 GB
 PACKAGE_FIXED_S = 6.0             # package: manifest, schema check, copying the baked folders
 PACKAGE_S_PER_VIEW_PIXEL = 6.7e-4 # package's quality report, per pixel of a scored view: the reference
                                   # renderer of the baked assets and the trained composite, at full
@@ -450,7 +453,7 @@ def bake_cost(cfg, res, block: BlockLoad) -> dict[str, float]:
     batch = br.batch * activation_bytes_per_sample(r) / 3.0
     return {"seconds": occ_s + field_s + eval_s + 4.0 * P / STORE_BYTES_PER_S,
             "device_bytes": _dev(4.0 * P + batch, u.gpu) if u.gpu else 0.0,
-            "host_bytes": HOST_RUNTIME_GB * GB + 4.0 * P + S**3 * mb * 8 * 1.3 + 3 * T**2 * 8,
+            "host_bytes": (HOST_RUNTIME_GB + BAKE_WORKING_GB) * GB + 4.0 * P + S**3 * mb * 8 * 1.3 + 3 * T**2 * 8,
             "macroblock_fraction": mb, "points": points}
 
 

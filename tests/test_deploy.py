@@ -540,15 +540,18 @@ def test_campus_prediction(prediction):
     # the graph's later stages hold every submodel (refine) or a whole level's rays (coarse
     # distillation): at paper scale the model says they outgrow one task's memory
     assert any(w.startswith("refine: predicted") and "GPU memory" in w for w in p.warnings)
-    # a task's device memory follows its recipe, not the photos: the pixels stay on the host
-    # (7 bytes each) and only a batch's rays move; 4x the photos adds host memory only
+    # a task's memory follows its recipe, not the photos: the pixels stay on the host (7 bytes
+    # each, at most pixel_cache_mb: a campus block already fills its 4096 MB) and only a batch's
+    # rays move; 4x the photos adds nothing, a smaller cache takes its difference off the host
     import dataclasses
 
     cfg, _ = config.load(CAMPUS)
     cap = costmodel.capture_for(cfg)
     more = costmodel.predict(cfg, capture=dataclasses.replace(cap, width=2 * cap.width, height=2 * cap.height))
     assert more.stage("train_block").gpu_gb == pytest.approx(train.gpu_gb)
-    assert more.stage("train_block").host_gb > train.host_gb
+    assert more.stage("train_block").host_gb == pytest.approx(train.host_gb)
+    small = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, pixel_cache_mb=1024.0))
+    assert costmodel.predict(small).stage("train_block").host_gb == pytest.approx(train.host_gb - 3.072)
     # lattice simulation (8x/4x encoder cost) at paper batch size: larger, and still one 80 GB GPU
     lat = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, simulate_lattice=True))
     lat_train = costmodel.predict(lat).stage("train_block")
