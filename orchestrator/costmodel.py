@@ -126,8 +126,8 @@ PACKAGE_S_PER_VIEW_PIXEL = 6.7e-4 # package's quality report, per pixel of a sco
                                   # renderer of the baked assets and the trained composite, at full
                                   # and quarter scale (toycity, 2 views: 33 s at 160x120, 444 at 640x480)
 REFERENCE_RENDER_S_PER_PIXEL = 3.3e-4  # one reference render (half the package's pair)
-VIEWER_CHECK_FIXED_S = 150.0      # viewer_check: Chromium start, block fetch/decode/upload, 3
-                                  # screenshots (toycity 155 s, the town 166 s on 2 shared cores)
+VIEWER_CHECK_FIXED_S = 50.0       # viewer_check: Chromium start, block fetch/decode/upload, 3
+                                  # screenshots (toycity 51-65 s alone on 2 cores, 155 s beside a run)
 GPU_MEMORY_GB = 80.0              # A100 / H100 80 GB (the deploy/ worker groups)
 
 
