@@ -588,3 +588,13 @@ def test_plan_with_data_prints_the_cost_of_the_real_blocks(tmp_path):
     row = next(line.split() for line in proc.stdout.splitlines() if line.strip().startswith("train_block "))
     assert row[1] == "2"
     assert "worker slots" in proc.stdout
+
+
+def test_package_cost_counts_the_views_it_scores():
+    """package scores up to eval_max_views interleaved and as many off-path held-out views (each
+    baked and trained, full and quarter scale): the prediction follows the count, not all eval views."""
+    cfg, _ = config.load(Path(__file__).resolve().parents[1] / "configs" / "town.yaml")
+    per_view = 200 * 150 * (1 + 1 / 16) * costmodel.PACKAGE_S_PER_VIEW_PIXEL
+    for offpath, views in ((0, 4), (8, 8), (2, 6)):
+        p = costmodel.predict(cfg, n_eval_views=17, image_size=(200, 150), n_offpath_views=offpath)
+        assert p.stage("package").seconds == pytest.approx(costmodel.PACKAGE_FIXED_S + views * per_view)

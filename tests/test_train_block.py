@@ -230,6 +230,14 @@ def test_a_pixel_cache_smaller_than_the_block_holds_a_uniform_subset(tiny_city):
         assert torch.equal(sub.rgb8[sub.starts[a]:sub.starts[a + 1]],
                            torch.from_numpy(rays.photo_u8(scene.cameras[k]).reshape(-1, 3)[got]))
     assert len(rays.PixelRays.from_masks(scene, info.cameras, masks.get, lambda k: 0.0, limit=len(full))) == len(full)
+    # find: where a camera's image pixels are held (a camera whose share is empty holds none)
+    flat = np.flatnonzero(masks[info.cameras[0]].reshape(-1))
+    where, ok = sub.find(0, flat)
+    assert torch.equal(sub.pix[torch.from_numpy(where)], torch.from_numpy(flat[ok]).int()) and 0 < ok.sum() < len(ok)
+    one = rays.PixelRays.from_masks(scene, info.cameras[:2], masks.get, lambda k: 0.0, limit=1, seed=0)
+    empty = next(a for a in range(2) if one.starts[a] == one.starts[a + 1])
+    where, ok = one.find(empty, np.flatnonzero(masks[info.cameras[empty]].reshape(-1)))
+    assert len(where) == 0 and not ok.any()
 
 
 def test_train_block_within_its_pixel_cache(tiny_city):

@@ -335,12 +335,10 @@ def parallel_map(fn: typing.Callable, items: list, min_items: int | None = None)
     items = list(items)
     ray = sys.modules.get("ray")
     on_ray = ray is not None and ray.is_initialized()
-    n = max(1, len(items) // max(1, MIN_ITEMS_PER_TASK if min_items is None else min_items))
-    if n == 1:
-        return _map_chunk(fn, items)
-    cpus = int(ray.cluster_resources().get("CPU", 1)) if on_ray else task_cpus()
-    n = max(1, min(cpus, n))
-    if n == 1:
+    n = len(items) // max(1, MIN_ITEMS_PER_TASK if min_items is None else min_items)
+    if n > 1:
+        n = min(n, int(ray.cluster_resources().get("CPU", 1)) if on_ray else task_cpus())
+    if n <= 1:
         return _map_chunk(fn, items)
     chunks = [items[a::n] for a in range(n)]
     if on_ray:

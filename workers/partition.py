@@ -436,17 +436,17 @@ def _sign_breaks(cam, axis: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
     return k0, k1, first, last
 
 
-def far_pieces(cam, lo: np.ndarray, hi: np.ndarray, level: Level, table: np.ndarray):
+def far_pieces(cam, lo: np.ndarray, hi: np.ndarray, level: Level, table: np.ndarray, breaks=None):
     """The far rays of ``cam`` on one level: pixels whose ray crosses no prism of the level (no span of
     ``lo``/``hi``), each owned by the outer block its far end lies in (the level's last column or row
     the direction points to, the camera's own where that component is 0). Returns (rows, c0, c1,
-    owner): runs of columns [c0, c1) of row ``rows`` and the block index owning them (-1: dropped)."""
+    owner): runs of columns [c0, c1) of row ``rows`` and the block index owning them (-1: dropped).
+    ``breaks``: the camera's ``(_sign_breaks(cam, 0), _sign_breaks(cam, 1))``, when already known."""
     H, W = cam.height, cam.width
     g0, g1 = _gaps(lo, hi, W)
     ic = int(np.clip(np.searchsorted(level.edges(0)[1:-1], cam.center[0], side="right"), 0, level.nx - 1))
     jc = int(np.clip(np.searchsorted(level.edges(1)[1:-1], cam.center[1], side="right"), 0, level.ny - 1))
-    kx0, kx1, xf, xl = _sign_breaks(cam, 0)
-    ky0, ky1, yf, yl = _sign_breaks(cam, 1)
+    (kx0, kx1, xf, xl), (ky0, ky1, yf, yl) = breaks or (_sign_breaks(cam, 0), _sign_breaks(cam, 1))
     cuts = np.sort(np.stack([np.zeros(H, dtype=np.int64), kx0, kx1, ky0, ky1, np.full(H, W)], 1), axis=1)
     p0, p1 = cuts[:, :-1], cuts[:, 1:]  # (H, 5) pieces of constant direction signs
     sx = np.where(p0 < kx0[:, None], xf[:, None], np.where(p0 < kx1[:, None], 0, xl[:, None]))
@@ -464,10 +464,11 @@ def far_pieces(cam, lo: np.ndarray, hi: np.ndarray, level: Level, table: np.ndar
 def _camera_assignment(job) -> list[tuple]:
     """Per level: the prism spans of every block of the level in camera ``cam`` and its far pieces."""
     cam, specs, far_rays = job
+    breaks = (_sign_breaks(cam, 0), _sign_breaks(cam, 1)) if far_rays else None  # the same on every level
     out = []
     for boxes, level, table in specs:
         lo, hi = box_spans(cam, boxes)
-        out.append((lo, hi, far_pieces(cam, lo, hi, level, table) if far_rays else None))
+        out.append((lo, hi, far_pieces(cam, lo, hi, level, table, breaks) if far_rays else None))
     return out
 
 
@@ -649,7 +650,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     boxes = [np.array([final[k][1].prism for k in ks]) for ks in by_level]
 
     with staged(Path(out)) as tmp:
-        total_px, unassigned_px = _assign_rays(r, B, cams, sorted(train + evals), part, by_level, boxes, tmp / "masks")
+        total_px, unassigned_px = _assign_rays(r, cams, sorted(train + evals), part, by_level, boxes, tmp / "masks")
         worst = min((b for b in blocks if b.level == 0 and b.cameras), key=lambda b: b.view_px, default=None)
         if worst is not None and worst.view_px < r.min_block_pixels:
             raise BadInput(f"{grid_desc}: block {worst.id} spans at most {worst.view_px:.1f} pixels in "
@@ -811,7 +812,7 @@ def _blocks(final: list[tuple[str, _Geo]], children: dict[str, list[str]]) -> li
     return blocks
 
 
-def _assign_rays(r: Recipe, B: _Builder, cams, cameras: list[int], part: Partition, by_level: list[list[int]],
+def _assign_rays(r: Recipe, cams, cameras: list[int], part: Partition, by_level: list[list[int]],
                  boxes: list[np.ndarray], runs: Path) -> tuple[int, int]:
     """Ray assignment of every block, every camera (cameras in parallel, ``parallel_map``): each
     block's pixel runs streamed into one npz per block under ``runs``, and each block's cameras, rays

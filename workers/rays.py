@@ -210,6 +210,17 @@ class PixelRays:
         return cls([scene.cameras[k] for k in ks], torch.from_numpy(starts), torch.from_numpy(pix),
                    torch.from_numpy(rgb8), [near(k) for k in ks])
 
+    def find(self, slot: int, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Where the image pixels ``flat`` (sorted flat indices) of camera slot ``slot`` are held:
+        (indices into this set, which of ``flat`` are held at all; a cache subset holds some)."""
+        s0, s1 = int(self.starts[slot]), int(self.starts[slot + 1])
+        held = self.pix[s0:s1].numpy()
+        if len(held) == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros(len(flat), dtype=bool)
+        pos = np.minimum(np.searchsorted(held, flat), len(held) - 1)
+        ok = held[pos] == flat
+        return s0 + pos[ok], ok
+
     def camera_of(self, idx: torch.Tensor) -> torch.Tensor:
         """Slot (index into ``cams``) of the camera of each pixel index."""
         return torch.searchsorted(self.starts, idx, right=True) - 1

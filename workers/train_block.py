@@ -317,11 +317,8 @@ def load_block(scene_dir: Path, partition_dir: Path, block_id: str, recipe: Reci
     dep_idx, dep_t = [], []
     for a, ci in enumerate(near_of):  # the held pixels that have a sparse depth target (slot a: camera ci)
         flat, t = depth_at[ci]
-        s0, s1 = int(pixels.starts[a]), int(pixels.starts[a + 1])
-        held = pixels.pix[s0:s1].numpy()
-        pos = np.minimum(np.searchsorted(held, flat), max(len(held) - 1, 0))
-        ok = held[pos] == flat
-        dep_idx.append(s0 + pos[ok])
+        where, ok = pixels.find(a, flat)
+        dep_idx.append(where)
         dep_t.append(t[ok])
     idx = torch.from_numpy(np.concatenate(dep_idx).astype(np.int64))
     depth_s = torch.zeros(len(idx))
