@@ -56,9 +56,19 @@ def _scenes_dir(store, base: Path) -> Path | None:
     return None if config.ray_job_copy(base) else base / "scenes"
 
 
+def _plain_ray_logs() -> None:
+    """Without a terminal, the task lines Ray forwards to the driver come without colour codes
+    (its prefix and the "[repeated 4x]" note of its deduplication have them): a log file or CI gets
+    plain lines, every one. Ray reads both variables when it is first imported."""
+    if not sys.stderr.isatty():
+        os.environ.setdefault("RAY_COLOR_PREFIX", "0")
+        os.environ.setdefault("RAY_DEDUP_LOGS", "0")
+
+
 def connect(cfg, address: str | None) -> str:
     """Start or join Ray (``address``, else $RAY_ADDRESS, else the config's ``ray.address``);
     returns the mode ('local' or the address joined)."""
+    _plain_ray_logs()
     import ray
 
     address = address or os.environ.get("RAY_ADDRESS") or cfg.ray.address
@@ -76,8 +86,8 @@ def connect(cfg, address: str | None) -> str:
     return address
 
 
-def _driver(cfg, base, store, run_id, use_ray, progress=True, prior=None, stages=None):
-    from orchestrator import monitor, plan as planmod
+def _driver(cfg, base, store, run_id, use_ray, progress=None, prior=None, stages=None):
+    from orchestrator import plan as planmod
     from orchestrator.dag import Driver
 
     plan = planmod.build(cfg, base)
@@ -89,36 +99,80 @@ def _driver(cfg, base, store, run_id, use_ray, progress=True, prior=None, stages
             plan.nodes[:] = [n for n in plan.nodes if n.stage in stages]
         return new
 
-    return plan, Driver(plan, store, expand, run_id, use_ray=use_ray,
-                        on_change=monitor.Progress() if progress else None, prior=prior)
+    return plan, Driver(plan, store, expand, run_id, use_ray=use_ray, on_change=progress, prior=prior)
 
 
 def run_graph(cfg, base: Path, store, run_id: str, *, address: str | None = None,
-              use_ray: bool = True, stages: tuple[str, ...] | None = None, progress: bool = True):
+              use_ray: bool = True, stages: tuple[str, ...] | None = None, progress: bool = True,
+              announce=None):
     """Drive the graph of ``cfg`` under the begun run record ``run_id``, as ``run`` does; returns
     (the nodes' runs, the driver of the last pass, how it ran: 'cache', 'in-process' or the mode
     of ``connect``).
 
     A rerun whose every node is in the store needs no Ray at all: a first pass in this process
     resolves the cache. It also checks a user's dataset (before any of it is stored), so bad
-    input fails there. Then Ray runs what is left. ``use_ray=False`` computes the misses in the
-    first pass instead; ``stages``: only the nodes of these stages run (a benchmark's cut graph).
+    input fails there. Then Ray runs what is left, with the live progress view
+    (``orchestrator.monitor.Progress``) unless ``progress`` is false; ``announce(line)`` gets the
+    cost model's prediction for what is left before it starts (:func:`predicted_line`).
+    ``use_ray=False`` computes the misses in the first pass instead; ``stages``: only the nodes
+    of these stages run (a benchmark's cut graph).
     """
-    _, first = _driver(cfg, base, store, run_id, use_ray=False, progress=False, stages=stages)
+    from orchestrator import monitor
+
+    _, first = _driver(cfg, base, store, run_id, use_ray=False, stages=stages)
     first.cached_only = use_ray
     runs, driver, mode = first.run(), first, "cache" if use_ray else "in-process"
     if use_ray and not first.complete:
         import ray
 
         mode = connect(cfg, address)
+        view = monitor.Progress() if progress else None
         try:
             store.check_shared(len([n for n in ray.nodes() if n.get("Alive")]))
-            _, driver = _driver(cfg, base, store, run_id, use_ray=True, progress=progress,
+            if announce is not None:
+                announce(predicted_line(cfg, base, store, first.runs, ray.cluster_resources()))
+            _, driver = _driver(cfg, base, store, run_id, use_ray=True, progress=view,
                                 prior=first, stages=stages)
             runs = driver.run()
         finally:
+            if view is not None:
+                view.close()
             ray.shutdown()
     return runs, driver, mode
+
+
+def predicted_line(cfg, base, store, runs: dict, cluster: dict) -> str:
+    """What ``run`` says before Ray starts the graph: the cost model's makespan (``plan``'s model,
+    orchestrator/costmodel.py) for the nodes not found in the store, on the cluster's GPUs, or on a
+    CPU cluster its worker slots (CPUs / ``resources.train_block.num_cpus``); from the computed
+    partition when the store has it, else from ``partition.grid``."""
+    from orchestrator import costmodel, plan as planmod
+
+    digests = {name: r.digest for name, r in runs.items()}
+    cached = {name for name, r in runs.items() if r.state.value == "cached"}
+    try:
+        if digests.get(planmod.INGEST) and digests.get(planmod.PARTITION):
+            from workers import ingest, partition
+
+            part = partition.Partition.load(store.materialize(digests[planmod.PARTITION]))
+            scene = ingest.Scene.load(store.materialize(digests[planmod.INGEST]))
+            pred, source = costmodel.predict_run(cfg, part, scene, base=base), "the partition"
+        else:
+            pred, source = costmodel.predict(cfg, base=base), "partition.grid"
+    except (BadInput, ValueError) as e:
+        return f"predicted: unknown ({e})"
+    if pred.device == "gpu":
+        slots, unit = int(cluster.get("GPU", 0)), "GPUs"
+    else:
+        slots, unit = int(cluster.get("CPU", 1) // max(cfg.resources.train_block.num_cpus, 1)), "worker slots"
+    seconds, _ = costmodel.remaining(pred, cached, slots)
+    return (f"predicted: {_duration(seconds)} on {max(slots, 1)} {unit} (cost model, blocks from {source}; "
+            f"{len(cached)} nodes found in the store)")
+
+
+def _duration(seconds: float) -> str:
+    """``_duration(949.2)`` -> ``"949 s (15.8 min)"``."""
+    return f"{seconds:.0f} s" + (f" ({seconds / 60:.1f} min)" if seconds >= 120 else "")
 
 
 def _rollback(store, run_id, driver, created: bool) -> None:
@@ -140,15 +194,23 @@ def _rollback(store, run_id, driver, created: bool) -> None:
 def cmd_run(args) -> int:
     from orchestrator import config, monitor
 
-    cfg, base = config.load(args.config, store=args.store)
+    _plain_ray_logs()
+    cfg, base = config.load(args.config, store=args.store, sets=args.set)
     created = _store_is_new(cfg, base)
     store = open_store(cfg, base)
     for old in store.close_interrupted_runs():
         print(f"closed run {old}: its driver is gone (interrupted); a rerun resumes its checkpoints")
     run_id = f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
-    store.begin_run(run_id, {"config": str(Path(args.config).resolve()), "name": cfg.name})
+    store.begin_run(run_id, {"config": str(Path(args.config).resolve()), "name": cfg.name,
+                             **({"overrides": list(args.set)} if args.set else {})})
     t0 = time.time()
-    runs, driver, mode = run_graph(cfg, base, store, run_id, address=args.address)
+    said: list[str] = []
+
+    def announce(line: str) -> None:
+        said.append(line)
+        print(line, flush=True)
+
+    runs, driver, mode = run_graph(cfg, base, store, run_id, address=args.address, announce=announce)
     bad = [r for r in runs.values() if r.bad_input]
     if bad:
         _rollback(store, run_id, driver, created)
@@ -161,7 +223,8 @@ def cmd_run(args) -> int:
     store.finish_run(run_id, "succeeded" if ok else "failed")
     predicted = node_predictions(cfg, base, store, {n: r.digest for n, r in runs.items()})
     print(monitor.summary(runs, time.time() - t0, predicted))
-    print(f"run {run_id} ({mode}): {'succeeded' if ok else 'failed'}; store {store.url}")
+    print(f"run {run_id} ({mode}): {'succeeded' if ok else 'failed'} in {_duration(time.time() - t0)}"
+          + (f"; {said[0]}" if said else "") + f"; store {store.url}")
     scenes = _scenes_dir(store, base)
     if ok and "package" in runs and scenes is None:
         print(f"scene: package output {runs['package'].digest} in the store (no local folder to export "
@@ -235,8 +298,12 @@ def cmd_status(args) -> int:
     from orchestrator import config
 
     _at_least("--last", args.last, 1)
+    if args.watch is not None and args.watch <= 0:
+        raise BadInput(f"--watch: expected seconds > 0, got {args.watch:g}")
     cfg, base = config.load(args.config, store=args.store)
     store = open_store(cfg, base)
+    if args.watch is not None:
+        return _watch(cfg, store, args.watch)
     runs = store.list_runs()
     if not runs:
         print("no runs")
@@ -252,18 +319,55 @@ def cmd_status(args) -> int:
         elif rec.get("interrupted"):
             state += " (interrupted)"
         print(f"{rec['run_id']}: {state}  " + ", ".join(f"{v} {k}" for k, v in sorted(states.items())))
+    from orchestrator import monitor
     from orchestrator.store import is_plan_record, run_config_name
 
     own = [r for r in runs if run_config_name(r) == cfg.name and not is_plan_record(r)]
+    if own and own[-1].get("state") == "running" and not store.driver_gone(own[-1]):
+        print(monitor.live_view(own[-1], store.live(own[-1]["run_id"])))
     nodes = own[-1].get("nodes", {}) if own else {}
     if nodes:  # this config's newest run node by node: measured time and peak memory beside the prediction
-        from orchestrator import monitor
-
         predicted = node_predictions(cfg, base, store, {name: n.get("outputs") for name, n in nodes.items()})
         print(monitor.node_table([(name, n["state"], n.get("wall_s") or 0.0, n.get("attempts", 0),
                                    n.get("metrics") or {}, n.get("usage") or {}) for name, n in nodes.items()],
                                  predicted))
     return 0
+
+
+def _newest_run(cfg, store) -> dict | None:
+    """This config's newest run record (plans left out), or None."""
+    from orchestrator.store import is_plan_record, run_config_name
+
+    own = [r for r in store.list_runs() if run_config_name(r) == cfg.name and not is_plan_record(r)]
+    return own[-1] if own else None
+
+
+def _watch(cfg, store, every_s: float) -> int:
+    """``status --watch``: this config's newest run, redrawn every ``every_s`` seconds while it runs
+    (in place on a terminal, appended blocks elsewhere), until it ends or Ctrl-C."""
+    from orchestrator import monitor
+
+    tty = sys.stdout.isatty()
+    try:
+        while True:
+            rec = _newest_run(cfg, store)
+            if rec is None:
+                print("no runs")
+                return 0
+            running = rec.get("state") == "running" and not store.driver_gone(rec)
+            try:
+                live = store.live(rec["run_id"]) if running else {}
+            except OSError:
+                live = {}
+            text = monitor.live_view(rec, live)
+            if not running and rec.get("state") == "running":
+                text += "\n(its driver is gone: interrupted)"
+            print(("\x1b[H\x1b[2J" if tty else "") + text + ("" if tty else "\n"), flush=True)
+            if not running:
+                return 0
+            time.sleep(every_s)
+    except KeyboardInterrupt:
+        return 0
 
 
 def node_predictions(cfg, base, store, digests: dict[str, str | None]) -> dict[str, tuple[float, float]]:
@@ -375,6 +479,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--store", help=STORE_HELP)
     r.add_argument("--address", help="Ray address: local, auto or ray://... (default: "
                                      "$RAY_ADDRESS, else the config's ray.address)")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key (dotted: --set train.steps=200; values are YAML; "
+                        "repeatable); recorded in the run record, and keys the nodes it changes")
     r.set_defaults(fn=cmd_run)
     pl = sub.add_parser("plan", help="print the graph the run would execute")
     pl.add_argument("config")
@@ -384,6 +491,9 @@ def main(argv: list[str] | None = None) -> int:
     st.add_argument("config")
     st.add_argument("--store", help=STORE_HELP)
     st.add_argument("--last", type=int, default=5)
+    st.add_argument("--watch", nargs="?", type=float, const=2.0, default=None, metavar="SECONDS",
+                    help="follow this config's newest run live (step, rays/s, PSNR, ETA per running node), "
+                         "every SECONDS (default 2), until it ends")
     st.set_defaults(fn=cmd_status)
     rp = sub.add_parser("report", help="error against run time for a run")
     rp.add_argument("config")

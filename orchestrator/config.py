@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Literal
 
 from workers import bake, ingest, lod_distill, package, partition, refine, synth, train_block, viewer_check
-from workers.common import BadInput, doc, need, parse, read_yaml, short_repr
+from workers.common import BadInput, apply_sets, doc, need, parse, read_yaml, short_repr
 
 #: A run name becomes part of run ids (store file names) and of the ``scenes/<name>`` folder.
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
@@ -142,17 +142,21 @@ class Config:
                 raise BadInput(f"browser_check: on, but {why}")
 
 
-def load(path: str | Path, store: str | None = None) -> tuple[Config, Path]:
+def load(path: str | Path, store: str | None = None, sets: tuple[str, ...] | list[str] = ()) -> tuple[Config, Path]:
     """Read a config file; returns the config and the folder relative paths are resolved from.
 
     ``store`` (the CLI's ``--store``) replaces ``store.url``; a relative path is taken from the
-    current directory, where the user typed it, not from the config's folder."""
+    current directory, where the user typed it, not from the config's folder. ``sets`` (``run
+    --set KEY=VALUE``, ``workers.common.apply_sets``) override the file's keys before the config
+    is checked, so a bad override is the same clear error as a bad key in the file, and the
+    recipes it changes key their nodes like any edit of the file."""
     path = Path(path)
     data = read_yaml(path, "config")
     if data is None:  # an empty file would run the demo city into a new store
         raise BadInput(f"{path}: empty config (expected a mapping of sections: name, source, store, ...)")
     if not isinstance(data, dict):
         raise BadInput(f"{path}: expected a mapping at the top level")
+    apply_sets(data, sets)
     try:
         cfg = parse(Config, data)
         if store is not None:

@@ -776,6 +776,16 @@ class _Graph:
         return now
 
 
+def remaining(pred: Prediction, done: Iterable[str], n_slots: int) -> tuple[float, int]:
+    """(makespan in seconds, task count) of the tasks of ``pred`` not in ``done`` (the nodes a run
+    found in the store) on ``n_slots`` GPUs or worker slots: what ``run`` predicts before it starts.
+    A cached node is a finished input, so its edges go; a run with nothing left predicts (0.0, 0)."""
+    done = set(done)
+    left = [dataclasses.replace(t, deps=tuple(d for d in t.deps if d not in done))
+            for t in pred.tasks if t.name not in done]
+    return (_Graph(left).schedule(max(1, n_slots)) if left else 0.0), len(left)
+
+
 def _pop_fitting(ready: dict[int, list[tuple[float, int]]], free: int) -> int | None:
     """Pop the highest-priority ready task that fits ``free`` GPUs: the one a scan of every ready
     task in priority order would start next (tasks it skipped fit no better now), or None."""

@@ -40,7 +40,9 @@ class State(str, enum.Enum):
 
 
 TERMINAL = {State.CACHED, State.DONE, State.FAILED, State.CANCELLED}
-LIVE_POLL_S = 5.0  # how often the driver reads running nodes' live metrics into the run record
+# how often the driver reads running nodes' live metrics into the run record and redraws the
+# progress; CITYWEB_PROGRESS_S sets it and the workers' progress lines (workers.submodel.Heartbeat)
+LIVE_POLL_S = float(os.environ.get("CITYWEB_PROGRESS_S", 5.0))
 AWAIT_POLL_S = 0.5  # how often a node fenced by a concurrent attempt looks for that one's result
 AWAIT_S = 3600.0    # how long it waits before it claims the node again itself
 
@@ -119,7 +121,8 @@ def execute(store_url: str, stage_name: str, recipe: dict, inputs: dict[str, str
     t0 = time.time()
     try:
         sink = (lambda values: store.put_live(run_id, name, values)) if run_id else None
-        with monitor.watch_log(out / "log.jsonl", name, sink=sink) as live, PeakMemory() as peak:
+        with monitor.watch_log(out / "log.jsonl", name, sink=sink, initial={"started": t0}) as live, \
+                PeakMemory() as peak:
             ckpt = store.checkpointer(key, claim=True)  # fences any older attempt still running
             metrics = stage.run(rec, folders, out, ckpt=ckpt) or {}
         wall = time.time() - t0
@@ -261,6 +264,7 @@ class Driver:
             "outputs": r.digest, "inputs": sorted(d.split("/")[0] for d in self._inputs(r).values()), "wall_s": round(r.wall_s, 3), "attempts": r.attempts,
             "metrics": r.metrics, "error": r.error, "node_id": r.node_id,
             **({"live": r.live} if r.live else {}),
+            **({"needs": monitor.needs(r.node.resources)} if r.state is State.RUNNING else {}),
             **({"usage": r.usage} if r.usage else {}),
             **({"started": r.started, "ended": r.ended} if r.ended is not None else {})}
             for name, r in self.runs.items()})
@@ -323,9 +327,12 @@ class Driver:
             return
         import ray
         res = r.node.resources
+        env = {"CITYWEB_NUM_CPUS": str(res.num_cpus)}
+        if "CITYWEB_PROGRESS_S" in os.environ:
+            env["CITYWEB_PROGRESS_S"] = os.environ["CITYWEB_PROGRESS_S"]
         opts = dict(name=r.node.name, num_cpus=res.num_cpus, num_gpus=res.num_gpus,
                     max_retries=res.max_retries, retry_exceptions=[TransientError],
-                    runtime_env={"env_vars": {"CITYWEB_NUM_CPUS": str(res.num_cpus)}})
+                    runtime_env={"env_vars": env})
         if res.memory_gb:
             opts["memory"] = int(res.memory_gb * 2**30)
         if self._remote is None:
@@ -352,6 +359,7 @@ class Driver:
         """Submit every ready node, wait for any to finish, repeat until nothing can run."""
         inflight: dict[Any, NodeRun] = {}
         self._record()
+        polled = time.time()
         while True:
             ready = self._ready()
             for r in ready:
@@ -360,8 +368,10 @@ class Driver:
                 import ray
                 timeout = AWAIT_POLL_S if self._awaiting else LIVE_POLL_S
                 done, _ = ray.wait(list(inflight), num_returns=1, timeout=timeout)
-                if not done:
+                if not done or time.time() - polled >= LIVE_POLL_S:
+                    polled = time.time()
                     self._read_live(inflight.values())
+                if not done:
                     continue
                 r = inflight.pop(done[0])
                 self._collect(r, lambda: ray.get(done[0]))
@@ -384,6 +394,8 @@ class Driver:
                 r.live, changed = values, True
         if changed:
             self._record()
+        else:
+            self.on_change(self)  # the progress view redraws (elapsed time, throttled lines)
 
     def _collect(self, r: NodeRun, get: Callable[[], dict]) -> None:
         try:
@@ -399,7 +411,7 @@ class Driver:
                 self._awaiting[r.node.name] = time.time() + AWAIT_S
                 return
             if should_retry(e, r.attempts, r.node.resources.max_retries):
-                r.state = State.PENDING
+                r.state, r.live = State.PENDING, {}
                 r.error = f"retrying after: {_one_line(e)}"
                 return
             r.state = State.FAILED

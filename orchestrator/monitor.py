@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
+import os
 import re
 import sys
 import threading
@@ -94,10 +96,27 @@ def scrape(text: str, metric: Metric, **tags: str) -> list[float]:
 _LABEL = re.compile(r'(\w+)="((?:[^"\\]|\\.)*)"')
 
 
+#: what a node's live record keeps from its log lines (docs/metrics.md, "The live view"): the
+#: gauges' fields, and the progress lines' total steps, throughput and ETA (workers.submodel.Heartbeat)
+LIVE_FIELDS = ("step", "steps", "loss", "psnr", "rays_per_s", "eta_s", "wall_s", "phase")
+#: log keys that hold a stage's held-out PSNR (refine's evaluation names it after the level)
+PSNR_KEYS = ("psnr", "l0_psnr")
+
+
 def latest(record: dict) -> dict:
-    """The fields of a log record that the gauges publish (numbers only)."""
-    return {m.field: float(record[m.field]) for m in GAUGES
-            if isinstance(record.get(m.field), (int, float)) and not isinstance(record[m.field], bool)}
+    """The numeric fields of a log record that the live view and the gauges take
+    (:data:`LIVE_FIELDS`; ``psnr`` also from ``l0_psnr``).
+
+    >>> latest({"event": "eval", "step": 300, "l0_psnr": 22.5, "tag": "after"})
+    {'step': 300.0, 'psnr': 22.5}"""
+    def number(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+    out = {k: float(record[k]) for k in LIVE_FIELDS if k != "psnr" and number(record.get(k))}
+    psnr = next((record[k] for k in PSNR_KEYS if number(record.get(k))), None)
+    if psnr is not None:
+        out["psnr"] = float(psnr)
+    return out
 
 
 def publish(node: str, values: dict) -> None:
@@ -117,13 +136,17 @@ def count_node(stage: str, outcome: str) -> None:
 
 
 @contextlib.contextmanager
-def watch_log(path: Path, node: str, every_s: float = 1.0, sink=None):
+def watch_log(path: Path, node: str, every_s: float = 1.0, sink=None, initial: dict | None = None):
     """Tail ``path`` (JSON lines) while the body runs: publish each new record as gauges, and keep
-    the newest value of every gauge in the dict this yields (the node's final values once the body
-    ends). ``sink(values)`` (the store's live record) is called whenever they change; its errors
-    never reach the stage, a lost update is superseded by the next."""
+    the newest value of every :data:`LIVE_FIELDS` in the dict this yields (the node's final values
+    once the body ends), which starts as ``initial`` (the task's ``started`` time). ``sink(values)``
+    (the store's live record) is called at once (with ``initial``) and whenever they change; its errors never reach
+    the stage, a lost update is superseded by the next."""
     stop = threading.Event()
-    values: dict = {}
+    values: dict = dict(initial or {})
+    if sink is not None and values:
+        with contextlib.suppress(Exception):
+            sink(dict(values))
 
     def tail():
         offset = 0
@@ -163,26 +186,154 @@ def watch_log(path: Path, node: str, every_s: float = 1.0, sink=None):
         thread.join(timeout=5)
 
 
-class Progress:
-    """One line per state change on stderr, plus a bar; cheap enough for any terminal or log."""
+def needs(res) -> str:
+    """What a node's task asks Ray for (``plan.Resources``), as the live view says it:
+    ``needs(Resources(num_cpus=1))`` -> ``"1 CPU"``; with ``num_gpus=1, memory_gb=8`` ->
+    ``"1 CPU, 1 GPU, 8 GiB"``."""
+    parts = [f"{res.num_cpus:g} CPU"]
+    if res.num_gpus:
+        parts.append(f"{res.num_gpus:g} GPU")
+    if res.memory_gb:
+        parts.append(f"{res.memory_gb:g} GiB")
+    return ", ".join(parts)
 
-    def __init__(self, stream=sys.stderr):
-        self.stream = stream
+
+def _seconds(s: float) -> str:
+    return f"{s:.1f} s" if s < 600 else f"{s / 60:.1f} min"
+
+
+def activity(state: str, live: dict | None, need: str | None = None, now: float | None = None) -> str:
+    """What a node is doing, in one line: its state, or for a running node ``waiting (needs 1
+    CPU)`` until its task starts, then its progress: ``step 120/600 (20%), 8800 rays/s, psnr
+    21.34 dB, elapsed 95.2 s, eta 380.1 s`` (``live``: the node's live record; ``elapsed`` from its
+    ``started`` time, else the stage's own ``wall_s``)."""
+    live = live or {}
+    if state != "running":
+        return state
+    if "started" not in live:
+        return f"waiting (needs {need})" if need else "waiting"
+    now = time.time() if now is None else now
+    parts = []
+    if "step" in live and "steps" in live:
+        step, steps = int(live["step"]), int(live["steps"])
+        phase = f"phase {int(live['phase'])} " if "phase" in live else ""
+        parts.append(f"{phase}step {step}/{steps} ({100 * step / max(steps, 1):.0f}%)")
+    elif "step" in live:
+        parts.append(f"step {int(live['step'])}")
+    else:
+        parts.append("running")
+    if "rays_per_s" in live:
+        parts.append(f"{live['rays_per_s']:.0f} rays/s")
+    if "psnr" in live:
+        parts.append(f"psnr {live['psnr']:.2f} dB")
+    parts.append(f"elapsed {_seconds(max(0.0, now - live['started']))}")
+    if "eta_s" in live and "steps" in live:
+        parts.append(f"eta {_seconds(live['eta_s'])}")
+    return ", ".join(parts)
+
+
+class Progress:
+    """What the driver prints while the graph runs (``Driver.on_change``), on stderr.
+
+    Every change of a node's activity is one plain line (``[  12.3s] [####.....] 3/16
+    train_block[L0_1_1]: waiting (needs 1 CPU)``, then ``running``, ``done``). On a terminal each
+    running node also has a tqdm bar, redrawn in place from its live record; elsewhere (``ray job
+    submit``, CI, a log file) a running node's progress is a plain line at most every
+    ``every_s`` seconds, with no control characters."""
+
+    def __init__(self, stream=None, tty: bool | None = None, every_s: float = 30.0, clock=time.time):
+        self.stream = stream or sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)()) if tty is None else tty
+        self.every_s, self.clock = every_s, clock
         self.seen: dict[str, str] = {}
-        self.t0 = time.time()
+        self.last_line: dict[str, float] = {}
+        self.bars: dict = {}
+        self.t0 = clock()
 
     def __call__(self, driver) -> None:
         runs = driver.runs
+        now = self.clock()
+        finished = sum(x.state.value in ("done", "cached", "failed", "cancelled") for x in runs.values())
         for name, r in runs.items():
             state = r.state.value
-            if self.seen.get(name) != state:
-                self.seen[name] = state
-                finished = sum(x.state.value in ("done", "cached", "failed", "cancelled")
-                               for x in runs.values())
-                bar = _bar(finished, len(runs))
+            shown = state if state != "running" else (
+                "running" if "started" in (r.live or {}) else f"waiting (needs {needs(r.node.resources)})")
+            if self.seen.get(name) != shown:
+                self.seen[name] = shown
                 extra = f" ({r.error.splitlines()[0]})" if r.error and state != "running" else ""
-                print(f"[{time.time() - self.t0:7.1f}s] {bar} {finished}/{len(runs)} "
-                      f"{name}: {state}{extra}", file=self.stream, flush=True)
+                self._line(f"[{now - self.t0:7.1f}s] {_bar(finished, len(runs))} {finished}/{len(runs)} "
+                           f"{name}: {shown}{extra}")
+            if state != "running":
+                self._close(name)
+                continue
+            text = activity(state, r.live, needs(r.node.resources), now)
+            if self.tty:
+                self._draw(name, r.live or {}, text)
+            elif "steps" in (r.live or {}) and now - self.last_line.get(name, -math.inf) >= self.every_s:
+                self.last_line[name] = now
+                self._line(f"[{now - self.t0:7.1f}s] {name}: {text}")
+
+    def _line(self, text: str) -> None:
+        if self.bars:
+            from tqdm import tqdm
+            tqdm.write(text, file=self.stream)
+        else:
+            print(text, file=self.stream, flush=True)
+
+    def _draw(self, name: str, live: dict, text: str) -> None:
+        from tqdm import tqdm
+
+        bar = self.bars.get(name)
+        if bar is None:
+            # a terminal that reports no size (a bare pseudo-terminal) gets 120 x 40, not tqdm's
+            # "-1 rows", which hides every bar
+            sized = _columns(self.stream) > 0
+            bar = self.bars[name] = tqdm(total=1, file=self.stream, leave=False, dynamic_ncols=sized,
+                                         ncols=None if sized else 120, nrows=None if sized else 40,
+                                         bar_format="|{bar:20}| {desc}")
+        bar.total = max(int(live.get("steps", 1)), 1)
+        bar.n = min(int(live.get("step", 0)), bar.total) if "steps" in live else 0
+        bar.set_description_str(f"{name}: {text}", refresh=False)
+        bar.refresh()
+
+    def _close(self, name: str) -> None:
+        bar = self.bars.pop(name, None)
+        if bar is not None:
+            bar.close()
+
+    def close(self) -> None:
+        for name in list(self.bars):
+            self._close(name)
+
+
+def live_view(rec: dict, live: dict[str, dict] | None = None, now: float | None = None) -> str:
+    """A run in progress as ``status`` shows it, from its run record ``rec`` and the store's live
+    records (``Store.live``; fresher than the copy the driver keeps in ``rec``): a line of node
+    counts, then one line per running node (:func:`activity`), the same words as the driver's view.
+
+    >>> print(live_view({"run_id": "r", "state": "running", "nodes": {"train_block[L0_0_0]": {
+    ...     "state": "running", "needs": "1 CPU"}, "ingest": {"state": "done"}}}))
+    r: running; 1 done, 1 running
+      train_block[L0_0_0]: waiting (needs 1 CPU)"""
+    nodes = rec.get("nodes", {})
+    counts: dict[str, int] = {}
+    for n in nodes.values():
+        counts[n.get("state", "?")] = counts.get(n.get("state", "?"), 0) + 1
+    lines = [f"{rec.get('run_id')}: {rec.get('state', '?')}; "
+             + ", ".join(f"{v} {k}" for k, v in sorted(counts.items()))]
+    for name, n in sorted(nodes.items()):
+        if n.get("state") == "running":
+            values = {**(n.get("live") or {}), **((live or {}).get(name) or {})}
+            lines.append(f"  {name}: {activity('running', values, n.get('needs'), now)}")
+    return "\n".join(lines)
+
+
+def _columns(stream) -> int:
+    """The width of the terminal ``stream`` writes to (0: unknown)."""
+    try:
+        return os.get_terminal_size(stream.fileno()).columns
+    except (AttributeError, OSError, ValueError):
+        return 0
 
 
 def _bar(done: int, total: int, width: int = 20) -> str:

@@ -60,17 +60,21 @@ def test_watch_log_keeps_the_final_values_and_feeds_the_live_record(tmp_path):
         store.put_live("r1", "train_block[L0_0_0]", values)
         seen.append(values)
 
-    with monitor.watch_log(log, "train_block[L0_0_0]", every_s=0.05, sink=sink) as final:
+    with monitor.watch_log(log, "train_block[L0_0_0]", every_s=0.05, sink=sink, initial={"started": 7.0}) as final:
+        assert store.live("r1") == {"train_block[L0_0_0]": {"started": 7.0}}  # the task started: not waiting
         with open(log, "w") as f:
             f.write(json.dumps({"step": 10, "loss": 0.5}) + "\n")
             f.flush()
             deadline = time.time() + 10
-            while not seen and time.time() < deadline:
+            while len(seen) < 2 and time.time() < deadline:
                 time.sleep(0.02)
-            assert store.live("r1") == {"train_block[L0_0_0]": {"step": 10.0, "loss": 0.5}}
-            f.write(json.dumps({"step": 20, "psnr": 21.5, "note": "eval"}) + "\n")
+            assert store.live("r1") == {"train_block[L0_0_0]": {"started": 7.0, "step": 10.0, "loss": 0.5}}
+            f.write(json.dumps({"event": "progress", "step": 15, "steps": 40, "rays_per_s": 900.5, "eta_s": 12.0,
+                                "wall_s": 3.25}) + "\n")
+            f.write(json.dumps({"step": 20, "l0_psnr": 21.5, "note": "eval"}) + "\n")
             f.write('{"step": 3')  # a line still being written is not read
-    assert final == {"step": 20.0, "loss": 0.5, "psnr": 21.5}
+    assert final == {"started": 7.0, "step": 20.0, "loss": 0.5, "psnr": 21.5, "steps": 40.0, "rays_per_s": 900.5,
+                     "eta_s": 12.0, "wall_s": 3.25}
     assert seen[-1] == final
     store.finish_run("r1", "succeeded")
     assert store.live("r1") == {}

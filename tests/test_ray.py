@@ -3,6 +3,9 @@
 
 import json
 import os
+import pty
+import re
+import threading
 import socket
 import subprocess
 import sys
@@ -41,7 +44,10 @@ def test_embedded_run_then_rerun_from_cache(tmp_path):
     first = orchestrator("run", str(cfg), cwd=tmp_path, env=env)
     assert first.returncode == 0, first.stderr[-3000:]
     assert f"{n} nodes: {n} computed, 0 cached, 0 failed" in first.stdout
-    assert "train_block[L0_0_0]: running" in first.stderr  # driver progress
+    assert "train_block[L0_0_0]: done" in first.stderr  # driver progress
+    assert not re.search(r"[\x00-\x08\x0b-\x1f\x7f]", first.stdout + first.stderr)  # no TTY: plain lines
+    assert re.search(r"predicted: \d+ s.* on 2 worker slots", first.stdout)
+    assert re.search(r"succeeded in \d+ s", first.stdout)
     second = orchestrator("run", str(cfg), cwd=tmp_path, env=env)
     assert second.returncode == 0, second.stderr[-3000:]
     assert f"{n} nodes: 0 computed, {n} cached, 0 failed" in second.stdout
@@ -63,6 +69,52 @@ def test_embedded_run_then_rerun_from_cache(tmp_path):
         listed = [s["name"] for s in table["screenshots"]]  # the check's order, copied beside the page
         assert listed == [f"screenshots/{n}" for n in ("view.png", "blocks.png", "far.png") if n in shots]
         assert all((tmp_path / "report" / s["file"]).is_file() for s in table["screenshots"])
+
+
+def test_progress_under_a_terminal_and_status_watch(tmp_path):
+    """``run`` under a pseudo-terminal draws a training node's progress before the node ends, and
+    ``status --watch`` from another process (no terminal) follows its step count as it grows; the
+    run's ``--set`` is in its record."""
+    cfg = tiny_config(tmp_path)
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    env["CITYWEB_PROGRESS_S"] = "0.5"
+    master, slave = pty.openpty()
+    proc = subprocess.Popen([sys.executable, "-m", "orchestrator", "run", str(cfg), "--set", "train.steps=400"],
+                            cwd=tmp_path, env=env, stdin=subprocess.DEVNULL, stdout=slave, stderr=slave)
+    os.close(slave)
+    chunks = []
+
+    def read():
+        while True:
+            try:
+                data = os.read(master, 65536)
+            except OSError:  # the other end closed
+                return
+            if not data:
+                return
+            chunks.append(data)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    store = tmp_path / "store" / "runs"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (store.is_dir() and any(store.glob("tiny-*.json"))):
+        time.sleep(0.2)
+    watch = orchestrator("status", str(cfg), "--watch", "0.5", cwd=tmp_path, env=env, timeout=600)
+    assert proc.wait(timeout=600) == 0
+    reader.join(timeout=10)
+    os.close(master)
+    text = b"".join(chunks).decode(errors="replace")
+    done = text.index("train_block[L0_0_0]: done")
+    bar = re.search(r"\| train_block\[L0_0_0\]: step (\d+)/400 \(\d+%\)", text)
+    assert bar and int(bar.group(1)) < 400 and bar.start() < done, text[-3000:]
+    assert "\r" in text[:done]  # redrawn in place
+    assert watch.returncode == 0, watch.stderr[-2000:]
+    assert not re.search(r"[\x00-\x08\x0b-\x1f\x7f]", watch.stdout)
+    steps = [int(m) for m in re.findall(r"train_block\[L0_0_0\]: step (\d+)/400", watch.stdout)]
+    assert len(set(steps)) >= 2 and steps == sorted(steps), watch.stdout[-3000:]
+    rec = json.loads(next(store.glob("tiny-*.json")).read_text())
+    assert rec["meta"]["overrides"] == ["train.steps=400"] and rec["state"] == "succeeded"
 
 
 def _get(url, token, timeout=10):

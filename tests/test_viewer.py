@@ -355,3 +355,26 @@ def test_a_browser_that_does_not_start_is_retried(tmp_path, monkeypatch):
     with pytest.raises(FileNotFoundError, match=r"absent not found .* on ") as e:
         vc.run(vc.Recipe(), {"site": tmp_path, "viewer": ROOT / "viewer"}, tmp_path / "out")
     assert should_retry(e.value, attempts=1, max_retries=2)
+
+
+def test_hud_shows_the_time_until_the_gpu_is_done(browser, server):
+    """The animation loop's HUD: frames per second from the time until a frame is done (a 1-pixel
+    readback every 30 frames here, timer_query=0), the CPU's submit time apart and labelled; under
+    SwiftShader the frame takes longer than its submission."""
+    page = browser.new_page(viewport={"width": 160, "height": 120})
+    errors = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(f"{server.url}/viewer/index.html?manifest=/scene/manifest.json&w={W}&h={H}&timer_query=0")
+    page.evaluate("window.cityweb.ready")
+    page.wait_for_function("() => / fps \\(/.test(document.querySelector('#hud .stats').textContent)",
+                           timeout=120_000)
+    text = page.evaluate("() => document.querySelector('#hud .stats').textContent")
+    st = page.evaluate("() => window.cityweb.stats()")
+    page.close()
+    assert not errors, errors
+    first = text.splitlines()[0]
+    assert "until the GPU is done; readback every 30 frames" in first, text
+    assert "to submit" in text.splitlines()[1], text
+    assert st["frameTimeMethod"] == "readback every 30 frames"
+    assert st["frameMs"] > st["submitMs"] > 0
+    assert abs(st["fps"] - 1000 / st["frameMs"]) < 1e-6

@@ -11,12 +11,14 @@
 //   max_level=N         never use blocks finer than... (debug) / min_level=N never coarser
 //   scale=F             internal resolution relative to the canvas' CSS size (default 1)
 //   fly=1               start in fly mode
+//   timer_query=0       time frames by readback even where the browser has a GPU timer query
 
 import { Renderer } from './renderer.js';
 import { BlockCache, decodeBlock, gpuBytes } from './blocks.js';
 import { normalizeManifest, selectCut, buildDraws, blockDistance } from './scene.js';
 import { checkIntrinsics, frustumPlanes, intrinsicsFromFov, lookAt, poseAxis, poseCenter, toPose, add, scale } from './camera.js';
 import { Controls } from './controls.js';
+import { FrameTimer } from './frametime.js';
 
 const LEVEL_TINTS = [[1.0, 0.25, 0.2], [0.2, 0.8, 0.25], [0.25, 0.45, 1.0], [1.0, 0.85, 0.1], [0.85, 0.3, 1.0], [0.1, 0.9, 0.9]];
 const HALTON = Array.from({ length: 16 }, (_, i) => {
@@ -50,6 +52,7 @@ export class Viewer {
     const dims = (layers) => (layers ? [layers[0].W.length, ...layers.map((l) => l.b.length)] : null);
     this.mlpDimsOf = dims;
     this.renderer = new Renderer(this.canvas, { exactFilter: this.opts.exactFilter, mlpDims: dims(this.scene.mlp) });
+    this.timer = new FrameTimer(this.renderer.gl, { useQuery: this.opts.timerQuery });
     if (this.scene.mlpMode === 'shared') this.renderer.setMLPs([this.scene.mlp], 'shared');
     this.cache = new BlockCache({
       budget: this.opts.budget,
@@ -194,8 +197,10 @@ export class Viewer {
     return {
       ...this.lastStats,
       levelsDrawn: levels,
-      fps: avg > 0 ? 1000 / avg : 0,
-      frameMs: avg,
+      submitMs: avg,
+      frameMs: this.timer.ms,
+      fps: this.timer.ms ? 1000 / this.timer.ms : null,
+      frameTimeMethod: this.timer.method,
       budget: this.cache.budget,
       residentBytes: this.cache.residentBytes,
       residentBlocks: this.cache.residentBlocks,
@@ -231,9 +236,9 @@ export class Viewer {
     const t0 = performance.now();
     this.draw(cam);
     this.renderer.present();
+    this.frameTimes.push(performance.now() - t0);
     this.renderer.readPixel();  // a readback waits for the GPU (finish() may return early)
     const ms = performance.now() - t0;
-    this.frameTimes.push(ms);
     this.dirty = false;
     const stats = { ...this.stats(), gpuFrameMs: ms };
     if (this.hud) this.hud(stats, true);
@@ -273,17 +278,20 @@ export class Viewer {
       const refine = !this.opts.deterministic && this.progressive > 0 && this.progressive < this.opts.progressiveFrames;
       if (this.dirty || refine || stillLoading) {
         const t0 = performance.now();
+        this.timer.begin();
         const cam = this.camera();
         const n = this.dirty || stillLoading ? 0 : this.progressive;
         const jitter = this.opts.deterministic || n === 0 ? [0, 0] : HALTON[n % HALTON.length];
         this.draw(cam, { jitter });
         this.renderer.accumulate(n);
         this.renderer.presentAverage();
-        this.frameTimes.push(performance.now() - t0);
+        this.frameTimes.push(performance.now() - t0);  // CPU time to submit, before any readback
+        this.timer.end(t0, () => this.renderer.readPixel());
         if (this.frameTimes.length > 120) this.frameTimes.splice(0, 60);
         this.progressive = n + 1;
         this.dirty = false;
       }
+      else this.timer.poll();
       if (hud) hud(this.stats());
       requestAnimationFrame(tick);
     };
@@ -307,6 +315,7 @@ function parseQuery() {
   if (q.get('min_level')) o.minLevel = Number(q.get('min_level'));
   if (q.get('scale')) o.scale = Number(q.get('scale'));
   if (q.get('max_samples')) o.maxSamples = Number(q.get('max_samples'));  // debug: cap samples per block ray
+  if (q.get('timer_query')) o.timerQuery = flag('timer_query');  // timer_query=0: time frames by readback
   return o;
 }
 
@@ -335,8 +344,13 @@ function makeHud(viewer) {
     if (!force && now - lastUpdate < 250) return;
     lastUpdate = now;
     const levels = Object.entries(s.levelsDrawn).map(([l, n]) => `L${l}:${n}`).join(' ');
+    const frameMs = s.gpuFrameMs ?? s.frameMs;  // renderOnce times its frame to the readback
+    const fps = (ms) => { const f = 1000 / ms; return f >= 10 ? f.toFixed(0) : f.toFixed(2); };
+    const ms = (v) => (v >= 1000 ? `${(v / 1000).toFixed(2)} s` : `${v.toFixed(1)} ms`);
     text.textContent =
-      `${s.fps >= 10 ? s.fps.toFixed(0) : s.fps.toFixed(2)} fps (${s.frameMs.toFixed(1)} ms/frame)\n` +
+      (frameMs != null ? `${fps(frameMs)} fps (${ms(frameMs)}/frame until the GPU is done; ${s.gpuFrameMs != null ? 'readback' : s.frameTimeMethod})\n`
+        : `fps: measuring (${s.frameTimeMethod})\n`) +
+      `CPU ${ms(s.submitMs)}/frame to submit\n` +
       `blocks: ${(s.drawn || []).length} drawn [${levels}], ${s.residentBlocks} resident${s.inFlight ? `, ${s.inFlight} loading` : ''}\n` +
       `GPU ${fmtBytes(s.residentBytes)} of ${fmtBytes(s.budget)}, fetched ${fmtBytes(s.bytesFetched)}\n` +
       `${s.mode} (F) · level colours ${s.levelColors ? 'on' : 'off'} (L)`;

@@ -52,6 +52,31 @@ def short_repr(value: Any, limit: int = 80) -> str:
     return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
+def num(v: Any, digits: int = 2) -> str:
+    """A number for a console line (log.jsonl keeps it whole): ``num(18.993123036875023)`` ->
+    ``"18.99"``, ``num(None)`` -> ``"n/a"``."""
+    return "n/a" if v is None else f"{v:.{digits}f}"
+
+
+def metrics_line(metrics: dict) -> str:
+    """A stage's metrics dict as one readable console line, numbers rounded by what they are: dB
+    (``*psnr*``, ``*_db``) to 2 decimals, SSIM and LPIPS to 3, seconds (``*_s``) to 0.1, other
+    floats to 4 significant digits; nested values and lists are left out (log.jsonl has them).
+
+    >>> metrics_line({"l0_psnr": 20.588370872678112, "l0_ssim": 0.71234, "wall_s": 12.345, "views": 6})
+    'l0_psnr 20.59, l0_ssim 0.712, wall_s 12.3, views 6'"""
+    out = []
+    for k, v in metrics.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float, type(None))):
+            continue
+        if isinstance(v, float):
+            digits = (2 if "psnr" in k or k.endswith("_db") else 3 if "ssim" in k or "lpips" in k
+                      else 1 if k.endswith("_s") else None)
+            v = f"{v:.{digits}f}" if digits is not None else f"{v:.4g}"
+        out.append(f"{k} {num(v) if v is None else v}")
+    return ", ".join(out)
+
+
 class _Refused(yaml.YAMLError):
     """YAML that parses but is refused: aliases, anchors, duplicate keys."""
 
@@ -262,6 +287,16 @@ def load_recipe(cls: type[T], path: str | os.PathLike | None = None, sets: typin
         if section is not None and (isinstance(data.get(section), dict) or "source" in data):
             data = dict(data.get(section) or {})
         where = str(path)
+    apply_sets(data, sets)
+    data.update({k: v for k, v in (extra or {}).items() if v is not None})
+    return parse(cls, data, where)
+
+
+def apply_sets(data: dict[str, Any], sets: typing.Iterable[str]) -> dict[str, Any]:
+    """Apply ``--set KEY=VALUE`` overrides to a mapping in place (and return it): dotted keys reach
+    nested mappings, created when missing; values are YAML. ``apply_sets({}, ["train.steps=50"])``
+    -> ``{"train": {"steps": 50}}``; ``["steps"]`` raises ``BadInput("--set steps: expected
+    KEY=VALUE (e.g. steps=100)")``."""
     for item in sets:
         if "=" not in item:
             raise BadInput(f"--set {item}: expected KEY=VALUE (e.g. steps=100)")
@@ -273,8 +308,7 @@ def load_recipe(cls: type[T], path: str | os.PathLike | None = None, sets: typin
             if not isinstance(node, dict):
                 raise BadInput(f"--set {item}: {part} is not a mapping")
         node[leaf] = load_yaml(value, f"--set {item}", "value")
-    data.update({k: v for k, v in (extra or {}).items() if v is not None})
-    return parse(cls, data, where)
+    return data
 
 
 def add_recipe_args(ap, section: str | None = None) -> None:

@@ -69,9 +69,9 @@ import numpy as np
 import torch
 
 from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
-                            describe, doc, empty_output, load_recipe, need, read_json, to_dict)
+                            describe, doc, empty_output, load_recipe, need, num, read_json, to_dict)
 from workers.rays import BlockMasks, NearBounds, PixelRays, cache_pixels, check_cache, evaluate_cut, make_view, viewer_scale
-from workers.submodel import (Log, configure, freeze, inputs_digest, level_schedule, load_block_model,
+from workers.submodel import (Heartbeat, Log, configure, freeze, inputs_digest, level_schedule, load_block_model,
                               load_checkpoint, lr_schedule, mlp_meta, parse_models, partition_keys, placed,
                               save_checkpoint, submodel_folder, write_submodel)
 
@@ -547,6 +547,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     n_acc = 0
     last = None
     t_train = 0.0
+    beat = Heartbeat(logw, r.steps, r.rays_per_batch, D.step)
     while D.step < r.steps:
         t0 = time.perf_counter()
         st = D.train_step()
@@ -555,15 +556,16 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
             acc[k] = acc.get(k, 0.0) + v
         n_acc += 1
         s = D.step
+        beat(s)
         if (r.eval_every and s % r.eval_every == 0) or s == r.steps:
             ev = D.evaluate()
             last = {**{k: v / n_acc for k, v in acc.items()}, **ev,
                     "occupied": D.student.occupancy.fraction_occupied(), "lr": D.lr_at(s),
                     "rays_per_s": n_acc * r.rays_per_batch / max(t_train, 1e-9)}
             logw({"event": "eval", **last})
-            log(f"lod_distill {b.id} step {s}/{r.steps} loss {last['loss']:.4f} psnr {ev.get('psnr')} "
-                f"children {ev.get('children_psnr')} fidelity {ev.get('fidelity_psnr')} lod gap {ev.get('lod_gap_db')} "
-                f"wall {D.wall:.1f}s")
+            log(f"lod_distill {b.id} step {s}/{r.steps} loss {last['loss']:.4f} psnr {num(ev.get('psnr'))} "
+                f"children {num(ev.get('children_psnr'))} fidelity {num(ev.get('fidelity_psnr'))} "
+                f"lod gap {num(ev.get('lod_gap_db'))} wall {D.wall:.1f} s")
             acc, n_acc, t_train = {}, 0, 0.0
         if ckpt is not None and r.ckpt_every and s % r.ckpt_every == 0 and s < r.steps:
             tick()

@@ -62,7 +62,6 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
-import json
 import math
 import sys
 import time
@@ -74,11 +73,11 @@ import numpy as np
 import torch
 
 from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
-                            describe, doc, empty_output, load_recipe, need, read_json, save_tensors, to_dict,
-                            write_json)
+                            describe, doc, empty_output, load_recipe, metrics_line, need, read_json, save_tensors,
+                            to_dict, write_json)
 from workers.rays import (BlockMasks, NearBounds, PixelRays, View, cache_pixels, check_cache, evaluate_cut, make_view,
                           viewer_scale, z_slab)
-from workers.submodel import (Log, configure, freeze, inputs_digest, load_block_model, load_checkpoint,
+from workers.submodel import (Heartbeat, Log, configure, freeze, inputs_digest, load_block_model, load_checkpoint,
                               parse_models, partition_keys, placed, save_checkpoint, submodel_folder, write_submodel)
 
 STAGE = "refine"
@@ -342,7 +341,9 @@ class Refiner:
         for p in params:
             p.requires_grad_(True)
         opt = torch.optim.Adam(params, lr=r.mlp_lr, betas=(0.9, 0.99), eps=1e-15)
+        beat = Heartbeat(logw, r.mlp_steps, r.mlp_batch)
         for s in range(r.mlp_steps):
+            beat(s)
             level = self.level_of_step(s + 1) if self.level_of_step(s + 1) in pools else 0
             pool = pools[level]
             n = pool["rgb"].shape[0]
@@ -497,7 +498,7 @@ def record(R: Refiner, results: dict, tag: str, what: str, logw, log, before: bo
     keys added) in log.jsonl and a line for a person."""
     results[tag] = R.evaluate(tag, before=before)
     logw({"event": "eval", **line, **results[tag]})
-    log(f"refine {what}: {json.dumps(results[tag], sort_keys=True)}")
+    log(f"refine {what}: {metrics_line(dict(sorted(results[tag].items())))}")
 
 
 def joint_phase(R: Refiner, opt, ckpt: Checkpointer | None, digest: str, results: dict, L: Log, logw,
@@ -510,6 +511,7 @@ def joint_phase(R: Refiner, opt, ckpt: Checkpointer | None, digest: str, results
     R.set_trainable(True)
     loss_acc, loss_n = 0.0, 0
     t_train = 0.0
+    beat = Heartbeat(logw, r.steps, r.rays_per_batch, R.step)
     while R.step < r.steps:
         t0 = time.perf_counter()
         lv = R.train_step(opt, R.step + 1)
@@ -518,6 +520,7 @@ def joint_phase(R: Refiner, opt, ckpt: Checkpointer | None, digest: str, results
         loss_acc += lv
         loss_n += 1
         s = R.step
+        beat(s)
         if r.eval_every and s % r.eval_every == 0 and s < r.steps:
             ev = R.evaluate(f"step_{s}")
             logw({"event": "eval", "loss": loss_acc / max(1, loss_n), **ev})

@@ -36,6 +36,7 @@ import json
 import math
 import os
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -154,6 +155,39 @@ def read_log(folder: Path) -> list[dict]:
                 except json.JSONDecodeError:
                     raise BadInput(f"{log_path}:{i + 1}: not a JSON line") from None
     return lines
+
+
+PROGRESS_S = 5.0  # seconds between a training loop's progress lines (CITYWEB_PROGRESS_S overrides)
+
+
+class Heartbeat:
+    """A training loop's progress lines in its ``log.jsonl``: ``{"event": "progress", "steps",
+    "rays_per_s", "steps_per_s", "eta_s"}`` (the writer adds ``step`` and ``wall_s``), at most one
+    every ``every_s`` seconds (``$CITYWEB_PROGRESS_S``, else :data:`PROGRESS_S`), so a person
+    watching the run (``orchestrator.monitor``) sees it move between evaluations.
+
+    The rates are over the wall time since the previous line, evaluations and checkpoints
+    included, so the ETA is what the rest of the loop will take at that pace. Example: 2048 rays
+    a step, steps 100 -> 150 in 5.0 s of a 600-step loop: 20480 rays/s, 10 steps/s, eta 45.0 s.
+    A line costs one JSON write; a step that writes none costs one clock read."""
+
+    def __init__(self, write, steps: int, rays_per_step: int, step: int = 0, every_s: float | None = None,
+                 clock=time.perf_counter):
+        if every_s is None:
+            every_s = float(os.environ.get("CITYWEB_PROGRESS_S", PROGRESS_S))
+        self.write, self.steps, self.rays_per_step, self.every_s, self.clock = write, steps, rays_per_step, every_s, clock
+        self.t_last, self.step_last = clock(), step
+
+    def __call__(self, step: int) -> None:
+        now = self.clock()
+        dt = now - self.t_last
+        if dt < self.every_s or step <= self.step_last:
+            return
+        rate = (step - self.step_last) / dt
+        self.write({"event": "progress", "step": step, "steps": self.steps, "steps_per_s": round(rate, 4),
+                    "rays_per_s": round(rate * self.rays_per_step, 1),
+                    "eta_s": round(max(self.steps - step, 0) / rate, 1)})
+        self.t_last, self.step_last = now, step
 
 
 # -------------------------------------------------------------------------------- the submodel

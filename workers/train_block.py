@@ -63,9 +63,9 @@ import numpy as np
 import torch
 
 from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
-                            describe, doc, empty_output, load_recipe, need, to_dict)
+                            describe, doc, empty_output, load_recipe, need, num, to_dict)
 from workers.rays import BlockMasks, PixelRays, RaySet, cache_pixels, check_cache, sparse_depth_targets, to_local
-from workers.submodel import (Log, adam_tensors, configure, level_schedule, lr_schedule, read_log, read_state,
+from workers.submodel import (Heartbeat, Log, adam_tensors, configure, level_schedule, lr_schedule, read_log, read_state,
                               recipe_digest, restore_adam, save_state, write_submodel)
 
 STAGE = "train_block"
@@ -640,10 +640,6 @@ class Trainer:
 # ---------------------------------------------------------------------------------------------- run
 
 
-def _fmt(v, digits: int) -> str:
-    return "n/a" if v is None else f"{v:.{digits}f}"
-
-
 def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer | None = None,
         block_id: str | None = None, log=None) -> dict:
     """Train one block (see the module doc). Returns the final metrics."""
@@ -687,6 +683,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
             trainer.cpu += cnow - c_last
             t_last, c_last = now, cnow
 
+        beat = Heartbeat(trainer.event, r.steps, r.rays_per_batch, trainer.step)
         while trainer.step < r.steps:
             t0, w0 = time.process_time(), time.perf_counter()
             lv = trainer.train_step()
@@ -696,6 +693,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
             trainer.loss_n += 1
             tick()
             s = trainer.step
+            beat(s)
             if (r.eval_every and s % r.eval_every == 0) or s == r.steps:
                 ev = trainer.evaluate()
                 tick()
@@ -710,8 +708,8 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
                         "occupied": trainer.model.occupancy.fraction_occupied(),
                         "lr": trainer.lr_at(s)}
                 trainer.event(line)
-                log(f"block {info.id} step {s}/{r.steps} loss {line['loss']:.4f} psnr {_fmt(ev['psnr'], 2)} "
-                    f"ssim {_fmt(ev['ssim'], 3)} lpips {_fmt(ev['lpips'], 3)} {line['rays_per_s']:.0f} rays/s ({line['rays_per_cpu_s']:.0f}/cpu-s) "
+                log(f"block {info.id} step {s}/{r.steps} loss {line['loss']:.4f} psnr {num(ev['psnr'], 2)} "
+                    f"ssim {num(ev['ssim'], 3)} lpips {num(ev['lpips'], 3)} {line['rays_per_s']:.0f} rays/s ({line['rays_per_cpu_s']:.0f}/cpu-s) "
                     f"{line['samples_per_ray']:.1f} samples/ray, wall {trainer.wall:.1f} s, cpu {trainer.cpu:.1f} s")
                 last_eval = line
                 trainer.loss_acc, trainer.loss_n = 0.0, 0
