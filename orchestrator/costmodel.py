@@ -100,6 +100,8 @@ HOST_RUNTIME_GB = 0.6        # a task process: python, numpy, torch, the ray wor
                              # light stages peak at 0.44-0.85 GB on toycity, docs/benchmarks.md)
 ALLOCATOR_FACTOR = 1.2       # caching allocator fragmentation over the live-tensor sum
 STORE_BYTES_PER_S = 0.5e9    # checkpoint hashing (one core) + write to a shared file system / S3
+CKPT_SHARD_BYTES = 2**30     # workers.submodel.CKPT_SHARD_BYTES: lod_distill's and refine's checkpoints
+                             # gather their state on the host one shard at a time
 SETUP_RAYS_PER_S = 1.0e5     # loading a block's rays (masks, images, sparse depth): toycity's
                              # 363k rays took 3.4 CPU s (measured with the throughput above)
 DECODE_PIXELS_PER_S = 30e6   # decode, validate and hash per core (ingest at 640x480: 16.6 MP in 0.7 s)
@@ -430,9 +432,12 @@ def refine_cost(cfg, res, blocks: list[BlockLoad], train_pixels: float, n_levels
     ckpt_s = n_ckpt * 12.0 * P * len(blocks) / STORE_BYTES_PER_S
     setup_s = train_pixels / SETUP_RAYS_PER_S + len(blocks) * 4.0 * P / STORE_BYTES_PER_S
     rays_host = _held(train_pixels, rr)
+    # a checkpoint or a resume holds one shard (about CKPT_SHARD_BYTES, plus at most one block's
+    # worth of parameters with their moments), never every block's state
+    ckpt_host = min(12.0 * P * len(blocks), CKPT_SHARD_BYTES + 12.0 * P)
     return {"seconds": phase1 + phase2 + ckpt_s + setup_s,
             "device_bytes": _dev(state + act, u.gpu) if u.gpu else 0.0,
-            "host_bytes": rays_host + 12.0 * P * len(blocks) + HOST_RUNTIME_GB * GB + (0 if u.gpu else state + act),
+            "host_bytes": rays_host + ckpt_host + HOST_RUNTIME_GB * GB + (0 if u.gpu else state + act),
             "state": state, "rays_host": rays_host, "blocks_per_ray": m}
 
 

@@ -540,6 +540,11 @@ def test_campus_prediction(prediction):
     # the graph's later stages hold every submodel (refine) or a whole level's rays (coarse
     # distillation): at paper scale the model says they outgrow one task's memory
     assert any(w.startswith("refine: predicted") and "GPU memory" in w for w in p.warnings)
+    # ... and nothing else outgrows its resources: refine's checkpoint gathers one shard at a
+    # time on the host (workers.submodel.CKPT_SHARD_BYTES), not every submodel's state
+    assert [w for w in p.warnings if "exceeds" in w] == [w for w in p.warnings if w.startswith("refine: predicted")
+                                                          and "GPU memory" in w], p.warnings
+    assert p.stage("refine").host_gb < config.load(CAMPUS)[0].resources.refine.memory_gb
     # a task's memory follows its recipe, not the photos: the pixels stay on the host (7 bytes
     # each, at most pixel_cache_mb: a campus block already fills its 4096 MB) and only a batch's
     # rays move; 4x the photos adds nothing, a smaller cache takes its difference off the host

@@ -21,8 +21,9 @@ partition block's; :func:`submodel_folder` finds a block's folder inside refine'
 metadata) and the log so far, handed to the stage's ``Checkpointer``. :func:`save_state` and
 :func:`read_state` move the files; :func:`adam_tensors` and :func:`restore_adam` carry Adam's moments;
 :func:`save_checkpoint` and :func:`load_checkpoint` store named parameters, optimizers and extra
-tensors with a JSON meta (lod_distill, refine; train_block names its tensors after its model's state
-dict). A checkpoint that does not match is refused with a ``BadInput`` naming the file;
+tensors with a JSON meta (lod_distill, refine), the parameters in shards of about
+``CKPT_SHARD_BYTES`` so that the host holds one shard at a time (train_block names its tensors after
+its model's state dict, one model in one file). A checkpoint that does not match is refused with a ``BadInput`` naming the file;
 :func:`recipe_digest` and :func:`inputs_digest` are what it must match.
 
 **Set-up** (docs/design.md §6.8): :func:`configure`; the schedules :func:`lr_schedule` and
@@ -413,12 +414,20 @@ def adam_tensors(opt, names: dict[int, str], prefix: str) -> dict[str, torch.Ten
     t = {}
     for group in opt.param_groups:
         for p in group["params"]:
-            st = opt.state.get(p, {})
-            for k in ADAM_KEYS:
-                if k in st:
-                    v = st[k] if torch.is_tensor(st[k]) else torch.tensor(float(st[k]))
-                    t[f"{prefix}{names[id(p)]}.{k}"] = v.detach().cpu().contiguous().clone()
+            t.update(_adam_of(opt, p, f"{prefix}{names[id(p)]}"))
     return t
+
+
+def _adam_of(opt, p: torch.Tensor, name: str) -> dict[str, torch.Tensor]:
+    """Adam's state of one parameter ``p`` of ``opt`` as host tensors ``<name>.<key>`` ({} before its
+    first step)."""
+    st = opt.state.get(p, {})
+    out = {}
+    for k in ADAM_KEYS:
+        if k in st:
+            v = st[k] if torch.is_tensor(st[k]) else torch.tensor(float(st[k]))
+            out[f"{name}.{k}"] = v.detach().cpu().contiguous().clone()
+    return out
 
 
 def restore_adam(opt, names: dict[int, str], tensors: dict[str, torch.Tensor], prefix: str, path: Path) -> None:
@@ -437,38 +446,100 @@ def restore_adam(opt, names: dict[int, str], tensors: dict[str, torch.Tensor], p
                                 "exp_avg_sq": eq.to(p.device).clone()}
 
 
+#: host bytes a checkpoint gathers at a time: the parameters and Adam moments go to files of about
+#: this size, one after another, so saving or resuming refine's whole model set (283 GB at campus
+#: scale) never holds more than one shard on the host
+CKPT_SHARD_BYTES = 1 << 30
+
+
 def save_checkpoint(ckpt: Checkpointer, step: int, params: dict[str, torch.Tensor], opts: list, extra: dict,
-                    meta: dict, log_lines: list[dict], prefix: str) -> None:
+                    meta: dict, log_lines: list[dict], prefix: str, shard_bytes: int = CKPT_SHARD_BYTES) -> None:
     """Checkpoint of named parameters (``param.<name>``), the Adam state of each of ``opts``
     (``optim<i>.<name>.<key>``), ``extra`` tensors (``extra.<key>``) and the JSON ``meta`` (with
-    ``format`` and ``recipe_sha256``, what :func:`load_checkpoint` checks)."""
-    t = {f"param.{n}": p.detach().cpu().contiguous() for n, p in params.items()}
+    ``format`` and ``recipe_sha256``, what :func:`load_checkpoint` checks).
+
+    Parameters with their moments fill ``state-00001.safetensors``, ``state-00002...`` up to about
+    ``shard_bytes`` each (a parameter is never split), gathered to the host one shard at a time;
+    ``state.safetensors`` holds ``extra`` and ``meta`` with the shard count (``"shards"``). A shard
+    closes once it reaches the limit, so it holds at most the limit plus one parameter: 0.4 GB
+    parameters (moments included) and a 1 GB limit give shards of three (1.2 GB)."""
     names = {id(p): n for n, p in params.items()}
-    for oi, opt in enumerate(opts):
-        t.update(adam_tensors(opt, names, f"optim{oi}."))
-    t.update({f"extra.{k}": v.detach().cpu().contiguous() for k, v in extra.items()})
-    save_state(ckpt, step, t, {"meta": json.dumps(meta, sort_keys=True)}, log_lines, prefix)
+    with tempfile.TemporaryDirectory(prefix=prefix) as tmp:
+        shard: dict[str, torch.Tensor] = {}
+        size, n = 0, 0
+        for name, p in params.items():
+            t = {f"param.{name}": p.detach().cpu().contiguous()}
+            for oi, opt in enumerate(opts):
+                t.update(_adam_of(opt, p, f"optim{oi}.{names[id(p)]}"))
+            shard.update(t)
+            size += sum(v.numel() * v.element_size() for v in t.values())
+            if size >= shard_bytes:
+                n += 1
+                save_tensors(Path(tmp) / f"state-{n:05d}.safetensors", shard)
+                shard, size = {}, 0
+        if shard:
+            n += 1
+            save_tensors(Path(tmp) / f"state-{n:05d}.safetensors", shard)
+            shard = {}
+        head = {f"extra.{k}": v.detach().cpu().contiguous() for k, v in extra.items()}
+        save_tensors(Path(tmp) / "state.safetensors", head, {"meta": json.dumps({**meta, "shards": n}, sort_keys=True)})
+        with open(Path(tmp) / "log.jsonl", "w") as f:
+            for line in log_lines:
+                f.write(_json_line(line))
+        ckpt.save(step, Path(tmp))
+
+
+def _read_tensors(path: Path) -> dict[str, torch.Tensor]:
+    """Every tensor of one checkpoint shard; BadInput naming it when missing or unreadable."""
+    from safetensors import SafetensorError, safe_open
+
+    if not path.is_file():
+        raise BadInput(f"{path}: checkpoint shard missing")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return {k: f.get_tensor(k) for k in f.keys()}
+    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+        raise BadInput(f"{path}: not a readable checkpoint shard ({type(e).__name__}: {e})") from None
 
 
 def load_checkpoint(folder: Path, params: dict[str, torch.Tensor], opts: list, fmt: str,
                     digest: str) -> tuple[dict, dict, list]:
-    """Restore a :func:`save_checkpoint` into ``params`` (in place) and ``opts``: (meta, extra
-    tensors, log lines). BadInput naming the file unless it is of format ``fmt`` for ``digest``."""
-    path, meta, t = read_state(folder, fmt)
+    """Restore a :func:`save_checkpoint` into ``params`` (in place) and ``opts``, one shard at a
+    time: (meta, extra tensors, log lines). BadInput naming the file unless it is of format ``fmt``
+    for ``digest`` and holds every parameter. (A checkpoint written before shards keeps everything
+    in ``state.safetensors``; it reads the same way.)"""
+    path, meta, head = read_state(folder, fmt)
     if meta.get("recipe_sha256") != digest:
         raise BadInput(f"{path}: checkpoint was written for another recipe or inputs "
                        f"({str(meta.get('recipe_sha256'))[:12]}, expected {digest[:12]})")
-    try:
+    names = {id(p): n for n, p in params.items()}
+    restored: set[str] = set()
+
+    def apply(t: dict[str, torch.Tensor], where: Path) -> None:
         with torch.no_grad():
             for n, p in params.items():
-                v = t[f"param.{n}"]
+                v = t.get(f"param.{n}")
+                if v is None:
+                    continue
                 if tuple(v.shape) != tuple(p.shape):
-                    raise BadInput(f"{path}: tensor {n} has shape {tuple(v.shape)}, expected {tuple(p.shape)}")
+                    raise BadInput(f"{where}: tensor {n} has shape {tuple(v.shape)}, expected {tuple(p.shape)}")
                 p.copy_(v.to(p.device, p.dtype))
-        names = {id(p): n for n, p in params.items()}
+                restored.add(n)
         for oi, opt in enumerate(opts):
-            restore_adam(opt, names, t, f"optim{oi}.", path)
-    except KeyError as e:
-        raise BadInput(f"{path}: damaged checkpoint (missing {e})") from None
-    extra = {k[len("extra."):]: v for k, v in t.items() if k.startswith("extra.")}
+            restore_adam(opt, names, t, f"optim{oi}.", where)
+
+    apply(head, path)
+    try:
+        shards = int(meta.get("shards", 0))
+    except (TypeError, ValueError):
+        raise BadInput(f"{path}: damaged checkpoint (shards {meta.get('shards')!r})") from None
+    for i in range(1, shards + 1):
+        shard = Path(folder) / f"state-{i:05d}.safetensors"
+        apply(_read_tensors(shard), shard)
+    missing = [n for n in params if n not in restored]
+    if missing:
+        raise BadInput(f"{path}: damaged checkpoint (missing 'param.{missing[0]}')")
+    extra = {k[len("extra."):]: v for k, v in head.items() if k.startswith("extra.")}
     return meta, extra, read_log(folder)
+
+
