@@ -159,8 +159,8 @@ def predicted_line(cfg, base, store, runs: dict, cluster: dict) -> str:
             pred, source = costmodel.predict_run(cfg, part, scene, base=base), "the partition"
         else:
             pred, source = costmodel.predict(cfg, base=base), "partition.grid"
-    except (BadInput, ValueError) as e:
-        return f"predicted: unknown ({e})"
+    except Exception as e:  # noqa: BLE001 - a prediction never stops a run
+        return f"predicted: unknown ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
     if pred.device == "gpu":
         slots, unit = int(cluster.get("GPU", 0)), "GPUs"
     else:
