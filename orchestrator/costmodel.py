@@ -102,8 +102,19 @@ ALLOCATOR_FACTOR = 1.2       # caching allocator fragmentation over the live-ten
 STORE_BYTES_PER_S = 0.5e9    # checkpoint hashing (one core) + write to a shared file system / S3
 CKPT_SHARD_BYTES = 2**30     # workers.submodel.CKPT_SHARD_BYTES: lod_distill's and refine's checkpoints
                              # gather their state on the host one shard at a time
-SETUP_RAYS_PER_S = 1.0e5     # loading a block's rays (masks, images, sparse depth): toycity's
-                             # 363k rays took 3.4 CPU s (measured with the throughput above)
+SETUP_RAYS_PER_S = 4.0e6     # a stage's training pixels gathered from the decoded photos into its cache
+                             # (workers.rays.PixelRays): refine's 1.2M on toycity in 0.3 s
+TRAIN_SETUP_S = 2.0          # train_block's set-up besides its pixels (sparse depth targets, eval
+                             # views, the geometry prior, the model): 0.9-2.8 s on toycity's blocks
+LOD_SETUP_S = 5.0            # lod_distill's (the children loaded and frozen, the prior, the target
+                             # pool's set-up): 5.5-7.0 s on toycity's coarse block
+LOD_VIEW_AREA = 0.25         # pixels of a held-out view at the scale a coarse level is seen from (the
+                             # viewer's handover distance), per pixel at full scale
+REFINE_LATTICE_FACTOR = 2.1  # refine's joint step on the bake lattice (refine.simulate_lattice) against
+                             # the same step on the continuous fields: 209 s against the 98 s the
+                             # per-sample cost gives, toycity, 600 steps
+MLP_RAY_S = 3.2e-6           # refine's phase 1, per ray of a step: the shared MLP alone on cached blends
+                             # (toycity: 1000 steps of 4096 in 13 s)
 DECODE_PIXELS_PER_S = 30e6   # decode, validate and hash per core (ingest at 640x480: 16.6 MP in 0.7 s)
 INGEST_S_PER_IMAGE = 0.003   # ingest's fixed cost per image (toycity's 54 at 160x120: 0.2 s)
 IMAGE_BYTES_PER_PIXEL = 1.5  # compressed photo bytes per pixel (8-bit RGB at ~2:1)
@@ -115,11 +126,11 @@ EVAL_PIXELS_FRACTION = 0.25  # share of an eval view's pixels that belong to the
 SYNTH_S_PER_RAY = 1.8e-6     # the procedural city's ray caster: toycity at 160x120 / 640x480 (2x2
 SYNTH_FIXED_S = 1.5          # supersampling) took 7.8 / 91.6 s
 MACROBLOCK_FRACTION_AT_64 = 0.23  # occupied 8^3 macroblocks at S = 64: measured on the toycity
+                                  # bake (runs/viewer-demo-hires, bake_log.json: 116 / 512);
+                                  # surfaces: the fraction falls like 64 / S at higher S
 # pixels of a block's training views per ray that trains it (the bake renders them all for its
 # occupancy): 806,400 / 390k on toycity's blocks, 1.89M / 0.98M on the town's
 VIEW_PIXELS_PER_BLOCK_RAY = 2.0
-                                  # bake (runs/viewer-demo-hires, bake_log.json: 116 / 512);
-                                  # surfaces: the fraction falls like 64 / S at higher S
 BAKE_WORKING_GB = 1.0             # bake's working set besides the field and the atlases, not itemized yet
                                   # (float64 field values on the lattice, the occupancy renders): the
                                   # demo's level-0 bakes peak at 1.5-1.7 GB, its coarse one at 3.0 GB
@@ -388,16 +399,19 @@ def train_cost(r, res, n_rays: float, n_eval_views: int, width: int, height: int
     n_ckpt = r.steps // r.ckpt_every if r.ckpt_every else 0
     ckpt_bytes = 12.0 * P + occ
     ckpt_s = n_ckpt * ckpt_bytes / STORE_BYTES_PER_S
-    setup_s = n_rays / SETUP_RAYS_PER_S
+    setup_s = TRAIN_SETUP_S + n_rays / SETUP_RAYS_PER_S
     return {"params": P, "state": state, "rays": rays, "activations": act, "transient": transient,
             "device_bytes": dev if u.gpu else 0.0, "host_bytes": host, "train_s": train_s, "eval_s": eval_s,
             "ckpt_s": ckpt_s, "setup_s": setup_s, "seconds": train_s + eval_s + ckpt_s + setup_s,
             "ckpt_bytes": ckpt_bytes, "n_ckpt": n_ckpt, "kept": u.kept, "cand": u.cand, "gpu": u.gpu}
 
 
-def distill_cost(cfg, res, block: BlockLoad, n_children: int) -> dict[str, float]:
+def distill_cost(cfg, res, block: BlockLoad, n_children: int, n_eval_views: int = 1, width: int = 0,
+                 height: int = 0) -> dict[str, float]:
     """One lod_distill task: the student (the children's architecture) trained on the coarse
-    block's rays against its frozen children (workers/lod_distill.py)."""
+    block's rays against its frozen children (workers/lod_distill.py), evaluated before, every
+    ``eval_every`` steps and at the end on ``n_eval_views`` held-out views of ``width`` x
+    ``height`` at full scale and at the level's viewing scale, the children once."""
     r, lr = cfg.train, cfg.lod
     u = _Unit(r, res)
     P = n_parameters(r)
@@ -407,27 +421,40 @@ def distill_cost(cfg, res, block: BlockLoad, n_children: int) -> dict[str, float
     step_s = lr.rays_per_batch * u.ray_fb() + pts * u.s * (1.0 + 1.0 / 3.0)
     n_ckpt = lr.steps // lr.ckpt_every if lr.ckpt_every else 0
     ckpt_s = n_ckpt * 12.0 * P / STORE_BYTES_PER_S
-    setup_s = block.n_rays / SETUP_RAYS_PER_S + n_children * 4.0 * P / STORE_BYTES_PER_S
+    views = min(n_eval_views, lr.eval_max_views) if lr.eval_max_views else n_eval_views
+    n_evals = 2 + ((lr.steps - 1) // lr.eval_every if lr.eval_every else 0)
+    eval_s = (n_evals + 1) * views * width * height * (1.0 + LOD_VIEW_AREA) * u.ray_fwd()  # +1: the children
+    setup_s = LOD_SETUP_S + block.n_rays / SETUP_RAYS_PER_S + n_children * 4.0 * P / STORE_BYTES_PER_S
     act = (lr.rays_per_batch * u.kept + pts) * activation_bytes_per_sample(r) * ALLOCATOR_FACTOR
     pool = min(lr.target_pool, block.n_rays) * 44.0  # cached targets: rgb, diffuse, features, opacity
     work = 16.0 * P + n_children * 4.0 * P + act + pool + lr.rays_per_batch * u.kept * transient_bytes_per_sample(r)
     # the coarse block's pixels stay on the host (workers.rays.PixelRays, 7 bytes each); batches move
     host = _held(block.n_rays, lr) + (n_children + 3) * 4.0 * P + HOST_RUNTIME_GB * GB
-    return {"seconds": pool_s + lr.steps * step_s + ckpt_s + setup_s, "device_bytes": _dev(work, u.gpu) if u.gpu
-            else 0.0, "host_bytes": host + (0.0 if u.gpu else work), "rays_host": _held(block.n_rays, lr)}
+    return {"seconds": pool_s + lr.steps * step_s + eval_s + ckpt_s + setup_s, "device_bytes": _dev(work, u.gpu)
+            if u.gpu else 0.0, "host_bytes": host + (0.0 if u.gpu else work), "rays_host": _held(block.n_rays, lr),
+            "eval_s": eval_s}
 
 
-def refine_cost(cfg, res, blocks: list[BlockLoad], train_pixels: float, n_levels: int) -> dict[str, float]:
+def refine_cost(cfg, res, blocks: list[BlockLoad], train_pixels: float, n_levels: int, n_eval_views: int = 1,
+                width: int = 0, height: int = 0) -> dict[str, float]:
     """The joint refinement (workers/refine.py): every submodel and its Adam state on one device,
-    the union of the level-0 training pixels on the host (workers.rays.PixelRays: 7 bytes each)."""
+    the union of the level-0 training pixels on the host (workers.rays.PixelRays: 7 bytes each);
+    evaluated before, after phase 1, every ``eval_every`` and at the end on ``n_eval_views``
+    whole held-out images of ``width`` x ``height`` (each coarse level's cut and the fine one also
+    at that level's viewing scale)."""
     r, rr = cfg.train, cfg.refine
+    lat = dataclasses.replace(r, simulate_lattice=rr.simulate_lattice)  # what phase 2 evaluates
     u = _Unit(r, res)
     P = n_parameters(r)
     m = ray_multiplicity(sum(1 for b in blocks if b.level == 0))
-    phase1 = rr.mlp_pool * n_levels * m * u.ray_fwd()
-    phase2 = rr.steps * rr.rays_per_batch * m * u.ray_fb()
+    phase1 = rr.mlp_pool * n_levels * m * u.ray_fwd() + rr.mlp_steps * rr.mlp_batch * MLP_RAY_S
+    phase2 = rr.steps * rr.rays_per_batch * m * u.ray_fb() * (REFINE_LATTICE_FACTOR if rr.simulate_lattice else 1.0)
+    views = min(n_eval_views, rr.eval_max_views) if rr.eval_max_views else n_eval_views
+    n_evals = 3 + ((rr.steps - 1) // rr.eval_every if rr.eval_every else 0)
+    eval_s = n_evals * views * width * height * rr.eval_scale ** 2 * (1.0 + 2 * (n_levels - 1) * LOD_VIEW_AREA) \
+        * u.ray_fwd()
     state = 16.0 * P * len(blocks)
-    act = rr.rays_per_batch * m * u.kept * activation_bytes_per_sample(r) * ALLOCATOR_FACTOR
+    act = rr.rays_per_batch * m * u.kept * activation_bytes_per_sample(lat) * ALLOCATOR_FACTOR
     n_ckpt = rr.steps // rr.ckpt_every if rr.ckpt_every else 0
     ckpt_s = n_ckpt * 12.0 * P * len(blocks) / STORE_BYTES_PER_S
     setup_s = train_pixels / SETUP_RAYS_PER_S + len(blocks) * 4.0 * P / STORE_BYTES_PER_S
@@ -435,16 +462,17 @@ def refine_cost(cfg, res, blocks: list[BlockLoad], train_pixels: float, n_levels
     # a checkpoint or a resume holds one shard (about CKPT_SHARD_BYTES, plus at most one block's
     # worth of parameters with their moments), never every block's state
     ckpt_host = min(12.0 * P * len(blocks), CKPT_SHARD_BYTES + 12.0 * P)
-    return {"seconds": phase1 + phase2 + ckpt_s + setup_s,
-            "device_bytes": _dev(state + act, u.gpu) if u.gpu else 0.0,
+    return {"seconds": phase1 + phase2 + eval_s + ckpt_s + setup_s,
+            "device_bytes": _dev(state + act, u.gpu) if u.gpu else 0.0, "eval_s": eval_s,
             "host_bytes": rays_host + ckpt_host + HOST_RUNTIME_GB * GB + (0 if u.gpu else state + act),
             "state": state, "rays_host": rays_host, "blocks_per_ray": m}
 
 
-def bake_cost(cfg, res, block: BlockLoad) -> dict[str, float]:
+def bake_cost(cfg, res, block: BlockLoad, width: int = 0, height: int = 0) -> dict[str, float]:
     """One bake task (workers/bake.py): the field at the occupied macroblocks' voxels and the
     alive triplane texels (forward only), after rendering every pixel of the block's training views
-    (up to ``occupancy_max_rays``)."""
+    (up to ``occupancy_max_rays``); then baked and trained renders of ``eval_max_views`` held-out
+    views of ``width`` x ``height`` at ``eval_scale``."""
     r, br = cfg.train, cfg.bake
     u = _Unit(r, res)
     S = br.sparse_grid_resolution or r.grid_resolution
@@ -453,7 +481,7 @@ def bake_cost(cfg, res, block: BlockLoad) -> dict[str, float]:
     points = S**3 * mb * ((br.data_block_size + 1) / br.data_block_size) ** 3 + 3 * T**2
     occ_s = min(br.occupancy_max_rays, VIEW_PIXELS_PER_BLOCK_RAY * block.n_rays) * u.ray_fwd()
     field_s = points * u.s / 3.0
-    eval_s = br.eval_max_views * 2 * 1e5 * u.ray_fwd()  # baked and trained renders at eval_scale
+    eval_s = br.eval_max_views * 2 * width * height * br.eval_scale ** 2 * u.ray_fwd()
     P = n_parameters(r)
     batch = br.batch * activation_bytes_per_sample(r) / 3.0
     return {"seconds": occ_s + field_s + eval_s + 4.0 * P / STORE_BYTES_PER_S,
@@ -603,7 +631,8 @@ def _train_block_cost(wl: _Workload, node) -> tuple[float, float, float]:
 def _lod_distill_cost(wl: _Workload, node) -> tuple[float, float, float]:
     st, rs, lod = node.stage, node.resources, wl.cfg.lod
     b = wl.by_id[node.block]
-    c = _memo(wl.memo, (st, rs, b.n_rays, len(b.children)), distill_cost, wl.cfg, rs, b, len(b.children))
+    c = _memo(wl.memo, (st, rs, b.n_rays, len(b.children)), distill_cost, wl.cfg, rs, b, len(b.children),
+              wl.n_eval_views, wl.w, wl.h)
     prev = wl.notes_by_stage.get(st, (0.0, ""))
     if c["rays_host"] >= prev[0]:
         wl.notes_by_stage[st] = (c["rays_host"], f"{lod.steps} steps of {lod.rays_per_batch} rays + "
@@ -614,7 +643,7 @@ def _lod_distill_cost(wl: _Workload, node) -> tuple[float, float, float]:
 
 
 def _refine_cost(wl: _Workload, node) -> tuple[float, float, float]:
-    c = refine_cost(wl.cfg, node.resources, wl.blocks, wl.train_px, wl.n_levels)
+    c = refine_cost(wl.cfg, node.resources, wl.blocks, wl.train_px, wl.n_levels, wl.n_eval_views, wl.w, wl.h)
     wl.notes_by_stage[node.stage] = (f"all {len(wl.blocks)} submodels on one device ({c['state'] / GB:.0f} GB "
                                      f"of state), {c['rays_host'] / GB:.0f} GB of rays on the host; "
                                      f"{c['blocks_per_ray']:.1f} blocks per ray")
@@ -623,7 +652,7 @@ def _refine_cost(wl: _Workload, node) -> tuple[float, float, float]:
 
 def _bake_cost(wl: _Workload, node) -> tuple[float, float, float]:
     st, rs = node.stage, node.resources
-    c = _memo(wl.memo, (st, rs), bake_cost, wl.cfg, rs, wl.by_id[node.block])
+    c = _memo(wl.memo, (st, rs), bake_cost, wl.cfg, rs, wl.by_id[node.block], wl.w, wl.h)
     wl.notes_by_stage[st] = f"{c['points'] / 1e6:.1f}M field points ({c['macroblock_fraction']:.3f} of " \
                             "the macroblocks occupied), forward only"
     return c["seconds"], c["host_bytes"], c["device_bytes"]
