@@ -278,11 +278,29 @@ def test_occupancy_renders_start_at_the_block_interval():
     d_w = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
     owned = (0.0, 2.0, 0.0, 2.0)  # x in [0, 2], y in [0, 2]; local = world (centre 0, scale 1)
     o_l, d_l, t0, t1 = br.block_interval(o_w, d_w, np.zeros(3), np.zeros(3), 1.0, owned)
-    c, info = bake.occupancy_samples(Recorder(), o_l, d_l, t0, t1, 4.0 / 64, bake.Recipe(), br.RenderSettings())
+    alive, info = bake.occupancy_samples(Recorder(), o_l, d_l, t0, t1, 4.0 / 64, bake.Recipe(), br.RenderSettings(),
+                                         64)
     (o, d, t_min), = calls
     np.testing.assert_allclose(o, o_w[[0, 2]])          # the ray at y = 9 misses the prism
     np.testing.assert_allclose(t_min, [5.0, 0.0])        # from the prism's face; from the camera inside it
-    assert len(c) == 2 and info["n_rays"] == 3
+    assert info["n_alive_samples"] == 2 and info["n_rays"] == 3
+    point = torch.tensor([[0.5, 0.0, 0.0]], dtype=torch.float64)
+    np.testing.assert_array_equal(alive, bake.alive_from_samples(point, 64))  # the 8 voxels around it
+
+
+def test_voxel_set_is_the_unique_rows_of_all_its_chunks():
+    """Gathered chunk by chunk (merging as it grows), the alive voxels are exactly, and in the same
+    order as, ``np.unique`` of every chunk at once (so the bake's assets do not change)."""
+    rng = np.random.default_rng(0)
+    chunks = [rng.integers(0, 512, size=(int(rng.integers(0, 3000)), 3)) for _ in range(40)]
+    chunks += [np.zeros((0, 3), dtype=np.int64), np.full((5, 3), 511)]
+    vs = bake.VoxelSet(512)
+    for c in chunks:
+        vs.add(c)
+    np.testing.assert_array_equal(vs.ijk(), np.unique(np.concatenate(chunks), axis=0))
+    big = bake.VoxelSet(2048)  # campus's triplane resolution: keys past 2^32
+    big.add(np.array([[2047, 2047, 2047], [2047, 0, 5], [2047, 2047, 2047]]))
+    np.testing.assert_array_equal(big.ijk(), [[2047, 0, 5], [2047, 2047, 2047]])
 
 
 # ------------------------------------------------------------------ fidelity: rays, empty space, guard

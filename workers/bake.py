@@ -345,10 +345,6 @@ def atlas_layout(n_blocks: int, atlas_block: int, max_side: int = 2048) -> tuple
     return tuple(sorted((a, b, c), reverse=True))
 
 
-def _unique_rows(idx: np.ndarray) -> np.ndarray:
-    return np.unique(idx, axis=0) if len(idx) else idx.reshape(0, 3)
-
-
 def _pool(ijk: np.ndarray, f: int, res: int) -> np.ndarray:
     """(v, v, v) bool grid of the cells (size f) holding the alive voxels ijk; v = ceil(res / f)."""
     v = -(-res // f)
@@ -409,16 +405,19 @@ def alive_from_samples(c_train: torch.Tensor, resolution: int) -> np.ndarray:
     training-frame point (floor and ceil of the grid coordinate, GR's splat), unique."""
     if c_train.shape[0] == 0:
         return np.zeros((0, 3), dtype=np.int64)
-    v = 4.0 / resolution
+    R = resolution
+    v = 4.0 / R
     g = ((c_train.double() @ _MT.T) + 2.0) / v - 0.5
     lo = torch.floor(g).long()
     hi = torch.ceil(g).long()
-    out = []
+    keys = []  # linear C-order keys: one sort of integers instead of a sort of rows, same order
     for corner in itertools.product((0, 1), repeat=3):
         idx = torch.stack([hi[:, i] if b else lo[:, i] for i, b in enumerate(corner)], dim=1)
-        keep = ((idx >= 0) & (idx < resolution)).all(dim=1)
-        out.append(idx[keep])
-    return _unique_rows(torch.cat(out).numpy())
+        keep = ((idx >= 0) & (idx < R)).all(dim=1)
+        idx = idx[keep]
+        keys.append((idx[:, 0] * R + idx[:, 1]) * R + idx[:, 2])
+    k = torch.unique(torch.cat(keys)).numpy()
+    return np.stack([k // (R * R), (k // R) % R, k % R], axis=1)
 
 
 def voxel_touches_owned(ijk: np.ndarray, resolution: int, owned_local) -> np.ndarray:
@@ -439,22 +438,56 @@ def voxel_touches_owned(ijk: np.ndarray, resolution: int, owned_local) -> np.nda
     return keep.numpy()
 
 
+class VoxelSet:
+    """Distinct voxels (grid indices at ``resolution``) gathered chunk by chunk as linear keys, merged
+    whenever the unmerged part outgrows the merged one: memory follows the distinct voxels (8 bytes
+    each, twice during a merge), not the samples that found them (a foggy field has many times more).
+    ``ijk()`` is in C order, as ``np.unique(..., axis=0)`` of all of them would be."""
+
+    def __init__(self, resolution: int):
+        self.R = int(resolution)
+        self.merged = np.zeros(0, dtype=np.int64)
+        self.parts: list[np.ndarray] = []
+        self.pending = 0
+
+    def add(self, ijk: np.ndarray) -> None:
+        R = self.R
+        keys = (ijk[:, 0].astype(np.int64) * R + ijk[:, 1]) * R + ijk[:, 2]
+        self.parts.append(np.unique(keys))
+        self.pending += len(self.parts[-1])
+        if self.pending > max(len(self.merged), 1 << 20):
+            self._merge()
+
+    def _merge(self) -> None:
+        if self.parts:
+            self.merged = np.unique(np.concatenate([self.merged, *self.parts]))
+            self.parts, self.pending = [], 0
+
+    def ijk(self) -> np.ndarray:
+        self._merge()
+        k, R = self.merged, self.R
+        return np.stack([k // (R * R), (k // R) % R, k % R], axis=1)
+
+
 def occupancy_samples(source, o_local: np.ndarray, d_local: np.ndarray, t0: np.ndarray, t1: np.ndarray,
-                      step: float, recipe: Recipe, settings: br.RenderSettings) -> tuple[torch.Tensor, dict]:
-    """Contracted points of samples with weight > threshold and alpha > threshold (viewer step).
+                      step: float, recipe: Recipe, settings: br.RenderSettings,
+                      resolution: int) -> tuple[np.ndarray, dict]:
+    """The alive voxels (K, 3) at ``resolution`` (:func:`alive_from_samples` of every sample with
+    weight > threshold and alpha > threshold, viewer step), gathered per chunk of samples
+    (:class:`VoxelSet`), and the sample counts.
 
     Rays are rendered from their entry into the block's (owned) interval ``t0`` on, transmittance 1
     there: as the block contributes to a composite, where whatever lies in front belongs to other
     blocks. (Rendering the whole ray instead lets the model's own coarse far field in front dim the
     block's surfaces below the weight threshold: measured on toycity L0_1_1, 1.8 dB lost in the bake.)"""
     info: dict[str, Any] = {"n_rays": int(o_local.shape[0]), "n_samples": 0, "n_alive_samples": 0}
-    kept = []
+    voxels = VoxelSet(resolution)
 
     def keep(c: torch.Tensor, w: torch.Tensor, alpha: torch.Tensor) -> None:
         alive = (w > recipe.weight_threshold) & (alpha > recipe.alpha_threshold)
         info["n_samples"] += int(w.shape[0])
         info["n_alive_samples"] += int(alive.sum())
-        kept.append(c[alive])
+        voxels.add(alive_from_samples(c[alive], resolution))
 
     if hasattr(source, "render_samples"):
         hit = np.asarray(t1 > t0)
@@ -467,7 +500,7 @@ def occupancy_samples(source, o_local: np.ndarray, d_local: np.ndarray, t0: np.n
         for c, w, alpha in samples:
             keep(c, w, alpha)
         info["sampler"] = "viewer"
-    return (torch.cat(kept) if kept else torch.zeros(0, 3, dtype=torch.float64)), info
+    return voxels.ijk(), info
 
 
 def occupancy_grids(alive: np.ndarray, resolution: int, source=None) -> dict[int, np.ndarray]:
@@ -584,8 +617,7 @@ def bake_occupancy(source, recipe: Recipe, o_world: np.ndarray, d_world: np.ndar
     d_w = np.asarray(d_world, dtype=np.float64).reshape(-1, 3)
     clip = owned if recipe.clip_to_owned else (None, None, None, None)
     o_l, d_l, t0, t1 = br.block_interval(o_w, d_w, np.zeros(len(o_w)), center, scale, clip)
-    c_alive, info = occupancy_samples(source, o_l, d_l, t0, t1, step, recipe, settings)
-    alive = alive_from_samples(c_alive, R)
+    alive, info = occupancy_samples(source, o_l, d_l, t0, t1, step, recipe, settings, R)
     n_alive_seen = len(alive)
     if recipe.clip_to_owned and len(alive):
         owned_local = tuple(None if v is None else (float(v) - center[i // 2]) * scale for i, v in enumerate(owned))
