@@ -339,8 +339,8 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
                 write_png(out / "views" / f"{v.name}_browser.png", _to8(img))
                 write_png(out / "views" / f"{v.name}_reference.png", _to8(ref))
                 rows.append(row)
-                print(f"viewer_check {v.name}: {len(ids)} blocks, browser vs reference {row['psnr']:.1f} dB, "
-                      f"first frame {first:.2f} s, frame {ms:.0f} ms", file=sys.stderr, flush=True)
+                print(f"viewer_check {v.name}: {len(ids)} blocks, browser vs reference {row['psnr']:.2f} dB, "
+                      f"first frame {first:.1f} s, frame {ms:.0f} ms", file=sys.stderr, flush=True)
         finally:
             page.close()
         shots = screenshots(url, manifest, views[0], recipe.screenshot_size, out / "screenshots")
