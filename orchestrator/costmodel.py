@@ -95,6 +95,8 @@ RAY_MULTIPLICITY_2X2 = 1.93
 
 PIXEL_BYTES = 7              # workers.rays.PixelRays: int32 pixel index, uint8 RGB (rays built per batch),
                              # at most a stage's pixel_cache_mb (a uniform subset beyond it)
+PIXEL_BUILD_BYTES = 25       # transient per pixel while a stage gathers them (indices and masks of a
+                             # camera's runs): train_block standalone +121 MB for +4.9M pixels
 CUDA_CONTEXT_GB = 1.5        # CUDA context + torch allocator slack (typical for torch 2.x)
 HOST_RUNTIME_GB = 0.6        # a task process: python, numpy, torch, the ray worker (measured: the
                              # light stages peak at 0.44-0.85 GB on toycity, docs/benchmarks.md)
@@ -113,6 +115,9 @@ LOD_VIEW_AREA = 0.25         # pixels of a held-out view at the scale a coarse l
 REFINE_LATTICE_FACTOR = 2.1  # refine's joint step on the bake lattice (refine.simulate_lattice) against
                              # the same step on the continuous fields: 209 s against the 98 s the
                              # per-sample cost gives, toycity, 600 steps
+EVAL_VIEW_BYTES_PER_PIXEL = 280.0  # lod_distill's and refine's held-out views in memory, per pixel
+                             # (float64 rays, the photo, near bounds, cached renders): +0.6 GB for
+                             # lod_distill's 6 views at 640x480 over 160x120, +0.2 GB for refine's 2
 MLP_RAY_S = 3.2e-6           # refine's phase 1, per ray of a step: the shared MLP alone on cached blends
                              # (toycity: 1000 steps of 4096 in 13 s)
 DECODE_PIXELS_PER_S = 30e6   # decode, validate and hash per core (ingest at 640x480: 16.6 MP in 0.7 s)
@@ -125,6 +130,8 @@ EVAL_PIXELS_FRACTION = 0.25  # share of an eval view's pixels that belong to the
 
 SYNTH_S_PER_RAY = 1.8e-6     # the procedural city's ray caster: toycity at 160x120 / 640x480 (2x2
 SYNTH_FIXED_S = 1.5          # supersampling) took 7.8 / 91.6 s
+SYNTH_BYTES_PER_RAY = 560.0  # its working memory per ray of one image (the ray caster's buffers):
+                             # 0.45 / 1.10 GB peak at 160x120 / 640x480 with 2x2 supersampling
 MACROBLOCK_FRACTION_AT_64 = 0.23  # occupied 8^3 macroblocks at S = 64: measured on the toycity
                                   # bake (runs/viewer-demo-hires, bake_log.json: 116 / 512);
                                   # surfaces: the fraction falls like 64 / S at higher S
@@ -379,6 +386,11 @@ def _held(pixels: float, recipe) -> float:
     return min(pixels * PIXEL_BYTES, recipe.pixel_cache_mb * 1e6)
 
 
+def _gathering(pixels: float, recipe) -> float:
+    """Host bytes at the peak of gathering them: the held pixels and the transient per pixel."""
+    return _held(pixels, recipe) * (1.0 + PIXEL_BUILD_BYTES / PIXEL_BYTES)
+
+
 def train_cost(r, res, n_rays: float, n_eval_views: int, width: int, height: int) -> dict[str, float]:
     """One train_block task: memory (bytes) and time (seconds), itemized."""
     u = _Unit(r, res)
@@ -388,7 +400,7 @@ def train_cost(r, res, n_rays: float, n_eval_views: int, width: int, height: int
     act = (n_samples + r.sparsity_points) * activation_bytes_per_sample(r) * ALLOCATOR_FACTOR
     transient = n_samples * transient_bytes_per_sample(r)
     occ = r.occupancy_resolution**3 * 9.0  # float32 density, float32 step, bool
-    rays = _held(n_rays, r)  # on the host: a batch's rays are built there and moved
+    rays = _gathering(n_rays, r)  # on the host: a batch's rays are built there and moved
     work = state + act + transient + occ
     dev = _dev(work, u.gpu)
     host = rays + 12.0 * P + HOST_RUNTIME_GB * GB + (0.0 if u.gpu else work)
@@ -429,7 +441,8 @@ def distill_cost(cfg, res, block: BlockLoad, n_children: int, n_eval_views: int 
     pool = min(lr.target_pool, block.n_rays) * 44.0  # cached targets: rgb, diffuse, features, opacity
     work = 16.0 * P + n_children * 4.0 * P + act + pool + lr.rays_per_batch * u.kept * transient_bytes_per_sample(r)
     # the coarse block's pixels stay on the host (workers.rays.PixelRays, 7 bytes each); batches move
-    host = _held(block.n_rays, lr) + (n_children + 3) * 4.0 * P + HOST_RUNTIME_GB * GB
+    views_host = views * width * height * (1.0 + LOD_VIEW_AREA) * EVAL_VIEW_BYTES_PER_PIXEL
+    host = _gathering(block.n_rays, lr) + (n_children + 3) * 4.0 * P + views_host + HOST_RUNTIME_GB * GB
     return {"seconds": pool_s + lr.steps * step_s + eval_s + ckpt_s + setup_s, "device_bytes": _dev(work, u.gpu)
             if u.gpu else 0.0, "host_bytes": host + (0.0 if u.gpu else work), "rays_host": _held(block.n_rays, lr),
             "eval_s": eval_s}
@@ -462,9 +475,12 @@ def refine_cost(cfg, res, blocks: list[BlockLoad], train_pixels: float, n_levels
     # a checkpoint or a resume holds one shard (about CKPT_SHARD_BYTES, plus at most one block's
     # worth of parameters with their moments), never every block's state
     ckpt_host = min(12.0 * P * len(blocks), CKPT_SHARD_BYTES + 12.0 * P)
+    views_host = views * width * height * rr.eval_scale ** 2 * (1.0 + (n_levels - 1) * LOD_VIEW_AREA) \
+        * EVAL_VIEW_BYTES_PER_PIXEL
     return {"seconds": phase1 + phase2 + eval_s + ckpt_s + setup_s,
             "device_bytes": _dev(state + act, u.gpu) if u.gpu else 0.0, "eval_s": eval_s,
-            "host_bytes": rays_host + ckpt_host + HOST_RUNTIME_GB * GB + (0 if u.gpu else state + act),
+            "host_bytes": _gathering(train_pixels, rr) + ckpt_host + views_host + HOST_RUNTIME_GB * GB
+            + (0 if u.gpu else state + act),
             "state": state, "rays_host": rays_host, "blocks_per_ray": m}
 
 
@@ -592,7 +608,7 @@ def _synth_cost(wl: _Workload, node) -> tuple[float, float, float]:
     sr = wl.cfg.source.synth
     n = sr.capture.circles * sr.capture.images_per_circle + sr.capture.street_views
     secs = SYNTH_FIXED_S + n * sr.width * sr.height * sr.supersample**2 * SYNTH_S_PER_RAY
-    return secs, HOST_RUNTIME_GB * GB, 0.0
+    return secs, HOST_RUNTIME_GB * GB + sr.width * sr.height * sr.supersample**2 * SYNTH_BYTES_PER_RAY, 0.0
 
 
 def _ingest_cost(wl: _Workload, node) -> tuple[float, float, float]:

@@ -47,6 +47,13 @@ AWAIT_POLL_S = 0.5  # how often a node fenced by a concurrent attempt looks for 
 AWAIT_S = 3600.0    # how long it waits before it claims the node again itself
 
 
+# Stages whose task gets a Ray worker process of its own (``max_calls=1``): the procedural city's
+# renderer keeps its peak allocation in the process (the allocator does not hand it back), which
+# the tasks Ray runs next in that worker would carry (docs/benchmarks.md, "Stage cost against the
+# cost model at two image sizes").
+OWN_PROCESS = frozenset({"synth"})
+
+
 class TransientError(Exception):
     """An error worth retrying (I/O hiccup, lost object): the task reruns from its checkpoint."""
 
@@ -335,6 +342,8 @@ class Driver:
                     runtime_env={"env_vars": env})
         if res.memory_gb:
             opts["memory"] = int(res.memory_gb * 2**30)
+        if r.node.stage in OWN_PROCESS:
+            opts["max_calls"] = 1
         if self._remote is None:
             self._remote = ray.remote(execute)
         inflight[self._remote.options(**opts).remote(*args)] = r

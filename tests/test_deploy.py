@@ -556,7 +556,8 @@ def test_campus_prediction(prediction):
     assert more.stage("train_block").gpu_gb == pytest.approx(train.gpu_gb)
     assert more.stage("train_block").host_gb == pytest.approx(train.host_gb)
     small = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, pixel_cache_mb=1024.0))
-    assert costmodel.predict(small).stage("train_block").host_gb == pytest.approx(train.host_gb - 3.072)
+    gathered = 1.0 + costmodel.PIXEL_BUILD_BYTES / costmodel.PIXEL_BYTES  # held + transient while gathered
+    assert costmodel.predict(small).stage("train_block").host_gb == pytest.approx(train.host_gb - 3.072 * gathered)
     # lattice simulation (8x/4x encoder cost) at paper batch size: larger, and still one 80 GB GPU
     lat = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, simulate_lattice=True))
     lat_train = costmodel.predict(lat).stage("train_block")
