@@ -230,7 +230,7 @@ class Driver:
         self.cached_only = cached_only  # resolve cache hits only; leave misses pending
         self.on_change = on_change or (lambda d: None)
         self.runs: dict[str, NodeRun] = {n.name: NodeRun(n) for n in plan.nodes}
-        self._remote = None
+        self._remote: dict[bool, Any] = {}  # Ray remote functions: in a worker of its own or not
         self._external: dict[str, dict[str, str]] = {}
         self._checked: set[str] = set()  # nodes whose external inputs passed their preflight
         if prior is not None:  # a second pass of the same run (cmd_run: cache first, then Ray)
@@ -342,11 +342,10 @@ class Driver:
                     runtime_env={"env_vars": env})
         if res.memory_gb:
             opts["memory"] = int(res.memory_gb * 2**30)
-        if r.node.stage in OWN_PROCESS:
-            opts["max_calls"] = 1
-        if self._remote is None:
-            self._remote = ray.remote(execute)
-        inflight[self._remote.options(**opts).remote(*args)] = r
+        own = r.node.stage in OWN_PROCESS
+        if own not in self._remote:  # max_calls is the remote function's, not a call option
+            self._remote[own] = ray.remote(max_calls=1)(execute) if own else ray.remote(execute)
+        inflight[self._remote[own].options(**opts).remote(*args)] = r
 
     def _reject(self, r: NodeRun, e: BadInput) -> None:
         """The node's external input is bad: it fails before anything of it is stored."""
