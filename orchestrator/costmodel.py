@@ -138,6 +138,9 @@ MACROBLOCK_FRACTION_AT_64 = 0.23  # occupied 8^3 macroblocks at S = 64: measured
 # pixels of a block's training views per ray that trains it (the bake renders them all for its
 # occupancy): 806,400 / 390k on toycity's blocks, 1.89M / 0.98M on the town's
 VIEW_PIXELS_PER_BLOCK_RAY = 2.0
+COARSE_SURFACE_FACTOR = 2.0       # per level of detail: a coarse block's occupancy renders meet about twice
+                                  # the alive samples of a level finer, at the same lattice (toycity L1_0_0:
+                                  # 1.80M alive voxels, 30.9M samples; its children 0.71-1.03M, 7.9-12.1M)
 BAKE_WORKING_GB = 1.0             # bake's working set besides the field and the atlases, not itemized yet
                                   # (float64 field values on the lattice, the occupancy renders): the
                                   # demo's level-0 bakes peak at 1.5-1.7 GB, its coarse one at 3.0 GB
@@ -247,6 +250,7 @@ class BlockLoad:
     level: int
     n_rays: float
     children: tuple[str, ...] = ()
+    n_cameras: int | None = None  # its training cameras (None: unknown before the partition)
 
 
 def ray_multiplicity(n_blocks: int) -> float:
@@ -291,7 +295,8 @@ def blocks_from_grid(cfg, capture: Capture) -> tuple[list[BlockLoad], list[str]]
 
 def blocks_from_partition(part) -> list[BlockLoad]:
     """Blocks of an existing partition (``workers.partition.Partition``)."""
-    return [BlockLoad(b.id, b.level, float(b.n_rays or 0), tuple(b.children or ())) for b in part.blocks]
+    return [BlockLoad(b.id, b.level, float(b.n_rays or 0), tuple(b.children or ()), len(b.cameras))
+            for b in part.blocks]
 
 
 def graph_nodes(cfg, blocks: list[BlockLoad], base=None):
@@ -493,16 +498,19 @@ def bake_cost(cfg, res, block: BlockLoad, width: int = 0, height: int = 0) -> di
     u = _Unit(r, res)
     S = br.sparse_grid_resolution or r.grid_resolution
     T = r.triplane_resolution if br.triplane_resolution is None else br.triplane_resolution
-    mb = min(1.0, MACROBLOCK_FRACTION_AT_64 * 64.0 / S)
+    surf = COARSE_SURFACE_FACTOR ** block.level  # a coarse block: more surface at the same lattice
+    mb = min(1.0, MACROBLOCK_FRACTION_AT_64 * 64.0 / S * surf)
     points = S**3 * mb * ((br.data_block_size + 1) / br.data_block_size) ** 3 + 3 * T**2
-    occ_s = min(br.occupancy_max_rays, VIEW_PIXELS_PER_BLOCK_RAY * block.n_rays) * u.ray_fwd()
+    view_px = block.n_cameras * width * height if block.n_cameras else VIEW_PIXELS_PER_BLOCK_RAY * block.n_rays
+    occ_s = min(br.occupancy_max_rays, view_px) * u.ray_fwd() * surf
     field_s = points * u.s / 3.0
     eval_s = br.eval_max_views * 2 * width * height * br.eval_scale ** 2 * u.ray_fwd()
     P = n_parameters(r)
     batch = br.batch * activation_bytes_per_sample(r) / 3.0
     return {"seconds": occ_s + field_s + eval_s + 4.0 * P / STORE_BYTES_PER_S,
             "device_bytes": _dev(4.0 * P + batch, u.gpu) if u.gpu else 0.0,
-            "host_bytes": (HOST_RUNTIME_GB + BAKE_WORKING_GB) * GB + 4.0 * P + S**3 * mb * 8 * 1.3 + 3 * T**2 * 8,
+            "host_bytes": (HOST_RUNTIME_GB + BAKE_WORKING_GB * surf) * GB + 4.0 * P + S**3 * mb * 8 * 1.3
+            + 3 * T**2 * 8,
             "macroblock_fraction": mb, "points": points}
 
 
@@ -668,7 +676,8 @@ def _refine_cost(wl: _Workload, node) -> tuple[float, float, float]:
 
 def _bake_cost(wl: _Workload, node) -> tuple[float, float, float]:
     st, rs = node.stage, node.resources
-    c = _memo(wl.memo, (st, rs), bake_cost, wl.cfg, rs, wl.by_id[node.block], wl.w, wl.h)
+    b = wl.by_id[node.block]
+    c = _memo(wl.memo, (st, rs, b.level, b.n_rays, b.n_cameras), bake_cost, wl.cfg, rs, b, wl.w, wl.h)
     wl.notes_by_stage[st] = f"{c['points'] / 1e6:.1f}M field points ({c['macroblock_fraction']:.3f} of " \
                             "the macroblocks occupied), forward only"
     return c["seconds"], c["host_bytes"], c["device_bytes"]
