@@ -176,8 +176,11 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     results = [score(work, w, h) if args.rescore else run_size(work, w, h) for w, h in sizes]
-    seconds = json.loads((work / "seconds.json").read_text())["seconds"] if args.rescore else time.perf_counter() - t0
-    (work / "seconds.json").write_text(json.dumps({"seconds": seconds}))
+    if args.rescore:
+        seconds = json.loads((work / "seconds.json").read_text())["seconds"]
+    else:
+        seconds = time.perf_counter() - t0
+        (work / "seconds.json").write_text(json.dumps({"seconds": seconds}))
     text = markdown(results, seconds, rescored=args.rescore)
     print(text)
     if args.write:

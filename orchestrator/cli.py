@@ -146,18 +146,13 @@ def predicted_line(cfg, base, store, runs: dict, cluster: dict) -> str:
     orchestrator/costmodel.py) for the nodes not found in the store, on the cluster's GPUs, or on a
     CPU cluster its worker slots (CPUs / ``resources.train_block.num_cpus``); from the computed
     partition when the store has it, else from ``partition.grid``."""
-    from orchestrator import costmodel, plan as planmod
+    from orchestrator import costmodel
 
-    digests = {name: r.digest for name, r in runs.items()}
     cached = {name for name, r in runs.items() if r.state.value == "cached"}
     try:
-        if digests.get(planmod.INGEST) and digests.get(planmod.PARTITION):
-            from workers import ingest, partition
-
-            part = partition.Partition.load(store.materialize(digests[planmod.PARTITION]))
-            scene = ingest.Scene.load(store.materialize(digests[planmod.INGEST]))
-            pred, source = costmodel.predict_run(cfg, part, scene, base=base), "the partition"
-        else:
+        pred = _prediction(cfg, base, store, {name: r.digest for name, r in runs.items()})
+        source = "the partition"
+        if pred is None:
             pred, source = costmodel.predict(cfg, base=base), "partition.grid"
     except Exception as e:  # noqa: BLE001 - a prediction never stops a run
         return f"predicted: unknown ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
@@ -320,12 +315,11 @@ def cmd_status(args) -> int:
             state += " (interrupted)"
         print(f"{rec['run_id']}: {state}  " + ", ".join(f"{v} {k}" for k, v in sorted(states.items())))
     from orchestrator import monitor
-    from orchestrator.store import is_plan_record, run_config_name
 
-    own = [r for r in runs if run_config_name(r) == cfg.name and not is_plan_record(r)]
-    if own and own[-1].get("state") == "running" and not store.driver_gone(own[-1]):
-        print(monitor.live_view(own[-1], store.live(own[-1]["run_id"])))
-    nodes = own[-1].get("nodes", {}) if own else {}
+    newest = _newest_run(cfg, runs)
+    if newest and newest.get("state") == "running" and not store.driver_gone(newest):
+        print(monitor.live_view(newest, store.live(newest["run_id"])))
+    nodes = newest.get("nodes", {}) if newest else {}
     if nodes:  # this config's newest run node by node: measured time and peak memory beside the prediction
         predicted = node_predictions(cfg, base, store, {name: n.get("outputs") for name, n in nodes.items()})
         print(monitor.node_table([(name, n["state"], n.get("wall_s") or 0.0, n.get("attempts", 0),
@@ -334,11 +328,11 @@ def cmd_status(args) -> int:
     return 0
 
 
-def _newest_run(cfg, store) -> dict | None:
-    """This config's newest run record (plans left out), or None."""
+def _newest_run(cfg, runs: list[dict]) -> dict | None:
+    """This config's newest run record of ``runs`` (``Store.list_runs``, plans left out), or None."""
     from orchestrator.store import is_plan_record, run_config_name
 
-    own = [r for r in store.list_runs() if run_config_name(r) == cfg.name and not is_plan_record(r)]
+    own = [r for r in runs if run_config_name(r) == cfg.name and not is_plan_record(r)]
     return own[-1] if own else None
 
 
@@ -350,7 +344,7 @@ def _watch(cfg, store, every_s: float) -> int:
     tty = sys.stdout.isatty()
     try:
         while True:
-            rec = _newest_run(cfg, store)
+            rec = _newest_run(cfg, store.list_runs())
             if rec is None:
                 print("no runs")
                 return 0
@@ -374,14 +368,21 @@ def node_predictions(cfg, base, store, digests: dict[str, str | None]) -> dict[s
     """node -> (seconds, host GB) the cost model predicts for a run whose ingest and partition
     artifacts are ``digests['ingest']``, ``digests['partition']`` (as ``plan`` prints them); empty
     before both exist."""
+    pred = _prediction(cfg, base, store, digests)
+    return {} if pred is None else {t.name: (t.seconds, t.host_gb) for t in pred.tasks}
+
+
+def _prediction(cfg, base, store, digests: dict[str, str | None]):
+    """The cost model's prediction from a run's computed ingest and partition artifacts
+    (``costmodel.predict_run``), or None before both exist."""
     from orchestrator import costmodel, plan as planmod
     from workers import ingest, partition
 
     if not (digests.get(planmod.INGEST) and digests.get(planmod.PARTITION)):
-        return {}
+        return None
     part = partition.Partition.load(store.materialize(digests[planmod.PARTITION]))
     scene = ingest.Scene.load(store.materialize(digests[planmod.INGEST]))
-    return {t.name: (t.seconds, t.host_gb) for t in costmodel.predict_run(cfg, part, scene, base=base).tasks}
+    return costmodel.predict_run(cfg, part, scene, base=base)
 
 
 def cmd_report(args) -> int:

@@ -255,9 +255,8 @@ class Progress:
         now = self.clock()
         finished = sum(x.state.value in ("done", "cached", "failed", "cancelled") for x in runs.values())
         for name, r in runs.items():
-            state = r.state.value
-            shown = state if state != "running" else (
-                "running" if "started" in (r.live or {}) else f"waiting (needs {needs(r.node.resources)})")
+            state, need = r.state.value, needs(r.node.resources)
+            shown = "running" if state == "running" and "started" in (r.live or {}) else activity(state, r.live, need)
             if self.seen.get(name) != shown:
                 self.seen[name] = shown
                 extra = f" ({r.error.splitlines()[0]})" if r.error and state != "running" else ""
@@ -266,7 +265,7 @@ class Progress:
             if state != "running":
                 self._close(name)
                 continue
-            text = activity(state, r.live, needs(r.node.resources), now)
+            text = activity(state, r.live, need, now)
             if self.tty:
                 self._draw(name, r.live or {}, text)
             elif "steps" in (r.live or {}) and now - self.last_line.get(name, -math.inf) >= self.every_s:

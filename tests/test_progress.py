@@ -182,24 +182,12 @@ def test_remaining_drops_the_cached_nodes_and_their_edges():
     assert costmodel.remaining(pred, {"a", "b", "c", "d"}, 2) == (0.0, 0)
 
 
-class _Ckpt:
-    """A Checkpointer that keeps the folder it is handed (copied: the caller's is temporary)."""
-
-    def __init__(self, root):
-        self.root, self.folder = root, None
-
-    def save(self, step, folder):
-        import shutil
-
-        self.folder = self.root / f"step_{step}"
-        shutil.copytree(folder, self.folder)
-
-
 def test_checkpoint_shards_hold_one_part_of_the_state_each_and_restore_exactly(tmp_path):
     """Parameters with their Adam moments go to shards of about ``shard_bytes`` (what bounds the
     host memory of refine's checkpoint), and a resume restores parameters and moments exactly."""
     import torch
 
+    from workers.common import FolderCheckpointer
     from workers.submodel import load_checkpoint, save_checkpoint
 
     torch.manual_seed(0)
@@ -207,12 +195,12 @@ def test_checkpoint_shards_hold_one_part_of_the_state_each_and_restore_exactly(t
     opt = torch.optim.Adam(list(params.values()), lr=0.1)
     sum((p ** 2).sum() for p in params.values()).backward()
     opt.step()
-    ck = _Ckpt(tmp_path)
+    ck = FolderCheckpointer(tmp_path / "ckpt")
     meta = {"format": "t/1", "recipe_sha256": "abc", "step": 1}
     save_checkpoint(ck, 1, params, [opt], {"rng": torch.arange(3)}, meta, [{"step": 1}], "t_", shard_bytes=20_000)
     from safetensors import safe_open
 
-    shards = sorted(ck.folder.glob("state-*.safetensors"))
+    shards = sorted(ck.latest().glob("state-*.safetensors"))
     per_shard = []
     for path in shards:
         with safe_open(str(path), framework="pt") as f:
@@ -220,15 +208,15 @@ def test_checkpoint_shards_hold_one_part_of_the_state_each_and_restore_exactly(t
     assert per_shard == [2, 2, 1]  # 12 kB a parameter with its moments: a shard closes past 20 kB
     fresh = {k: torch.nn.Parameter(torch.zeros_like(v)) for k, v in params.items()}
     opt2 = torch.optim.Adam(list(fresh.values()), lr=0.1)
-    got, extra, lines = load_checkpoint(ck.folder, fresh, [opt2], "t/1", "abc")
+    got, extra, lines = load_checkpoint(ck.latest(), fresh, [opt2], "t/1", "abc")
     assert got["shards"] == 3 and torch.equal(extra["rng"], torch.arange(3)) and lines == [{"step": 1}]
     for k in params:
         assert torch.equal(fresh[k], params[k])
         a, b = opt.state[params[k]], opt2.state[fresh[k]]
         assert torch.equal(a["exp_avg"], b["exp_avg"]) and torch.equal(a["exp_avg_sq"], b["exp_avg_sq"])
-    (ck.folder / "state-00002.safetensors").unlink()  # a lost shard is a clear error, not a silent restart
+    (ck.latest() / "state-00002.safetensors").unlink()  # a lost shard is a clear error, not a silent restart
     with pytest.raises(BadInput, match=r"state-00002.safetensors: checkpoint shard missing"):
-        load_checkpoint(ck.folder, fresh, [opt2], "t/1", "abc")
+        load_checkpoint(ck.latest(), fresh, [opt2], "t/1", "abc")
 
 
 def test_the_cost_model_knows_the_checkpoint_shard_size():

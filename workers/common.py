@@ -69,11 +69,13 @@ def metrics_line(metrics: dict) -> str:
     for k, v in metrics.items():
         if isinstance(v, bool) or not isinstance(v, (int, float, type(None))):
             continue
-        if isinstance(v, float):
+        if v is None:
+            v = num(None)
+        elif isinstance(v, float):
             digits = (2 if "psnr" in k or k.endswith("_db") else 3 if "ssim" in k or "lpips" in k
                       else 1 if k.endswith("_s") else None)
             v = f"{v:.{digits}f}" if digits is not None else f"{v:.4g}"
-        out.append(f"{k} {num(v) if v is None else v}")
+        out.append(f"{k} {v}")
     return ", ".join(out)
 
 

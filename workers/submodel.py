@@ -463,14 +463,13 @@ def save_checkpoint(ckpt: Checkpointer, step: int, params: dict[str, torch.Tenso
     ``state.safetensors`` holds ``extra`` and ``meta`` with the shard count (``"shards"``). A shard
     closes once it reaches the limit, so it holds at most the limit plus one parameter: 0.4 GB
     parameters (moments included) and a 1 GB limit give shards of three (1.2 GB)."""
-    names = {id(p): n for n, p in params.items()}
     with tempfile.TemporaryDirectory(prefix=prefix) as tmp:
         shard: dict[str, torch.Tensor] = {}
         size, n = 0, 0
         for name, p in params.items():
             t = {f"param.{name}": p.detach().cpu().contiguous()}
             for oi, opt in enumerate(opts):
-                t.update(_adam_of(opt, p, f"optim{oi}.{names[id(p)]}"))
+                t.update(_adam_of(opt, p, f"optim{oi}.{name}"))
             shard.update(t)
             size += sum(v.numel() * v.element_size() for v in t.values())
             if size >= shard_bytes:
