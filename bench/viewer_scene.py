@@ -2,7 +2,8 @@
 benchmark and screenshots (until a trained scene is packaged).
 
 World (z up): solid ground below z = 0 (a square island of half side 9) with smooth non-repeating tints and two roads, box
-buildings (some across block seams), glossy roofs (features) so that the deferred MLP has work.
+buildings (some across block seams), glossy roofs (features) so that the deferred MLP has work, and a
+narrow shaft through the ground (``PIT``) that the blocks' floors close.
 The footprint [-4, 4]^2 is cut into a 4 x 4 grid of level-0 blocks (cells 2 x 2, outer ring
 unbounded outward) and a 2 x 2 grid of level-1 blocks (cells 4 x 4), the partition's conventions. Each block is
 baked by ``workers.bake.bake_block`` from the analytic field in its own local frame, with occupancy
@@ -35,6 +36,7 @@ BOXES = [  # x0, x1, y0, y1, height, rgb
     (-3.5, -2.6, -3.4, -2.5, 1.1, (0.3, 0.5, 0.9)),
     (0.8, 2.0, -3.6, -2.6, 0.6, (0.85, 0.3, 0.5)),
 ]
+PIT = (1.2, -1.0, 0.25)  # x, y, radius: a shaft through the ground (a hole the floor must cover)
 SIGMA_WORLD = 40.0   # density inside solids, per world unit
 ISLAND = 9.0         # half side of the ground square, world units
 EDGE = 0.04          # world width of the density transition
@@ -56,6 +58,7 @@ def world_field(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tens
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
     # the ground is a slab under a finite square island (the far field beyond it is empty sky)
     sd = torch.maximum(z, torch.maximum(x.abs(), y.abs()) - ISLAND)
+    sd = torch.maximum(sd, PIT[2] - torch.hypot(x - PIT[0], y - PIT[1]))
     # ground: smooth non-repeating tints, two roads along the block seams, grass far away
     tint = torch.stack([0.50 + 0.10 * torch.sin(0.9 * x + 0.4) * torch.cos(1.1 * y),
                         0.55 + 0.08 * torch.sin(0.7 * y + 0.3 * x),
@@ -221,7 +224,7 @@ def build_scene(out: Path, *, S: int = 32, T: int = 64, handover: float = 3.0, r
     out = Path(out)
     (out / "blocks").mkdir(parents=True, exist_ok=True)
     o, d = occupancy_rays(rays_side)
-    recipe = bake.Recipe(sparse_grid_resolution=S, triplane_resolution=T, eval_max_views=0)
+    recipe = bake.Recipe(sparse_grid_resolution=S, triplane_resolution=T, eval_max_views=0, floor_resolution=64)
     blocks = layout()
     for n, b in enumerate(blocks):
         mlp = demo_mlp(seed=1 + n if per_block_mlps else 0)
@@ -231,10 +234,12 @@ def build_scene(out: Path, *, S: int = 32, T: int = 64, handover: float = 3.0, r
         if not (folder / "block.json").exists():
             bake.bake_block(src, folder, recipe, o_world=o, d_world=d, owned=tuple(b["owned"]), block_id=b["id"],
                             level=b["level"], meta={"cell": b["cell"], "z_range": b["z_range"], "parent": b["parent"],
-                                                    "children": b["children"], "ij": b["ij"]})
+                                                    "children": b["children"], "ij": b["ij"]},
+                            floor_at=(b["cell"], 0.0))
         meta = json.loads((folder / "block.json").read_text())
         b.update({"assets": f"blocks/{b['id']}", "files": meta["files"], "bytes": meta["bytes"],
-                  "vram_bytes": meta["vram_bytes"], "far_field": meta["far_field"], "sparse_grid_resolution": S,
+                  "vram_bytes": meta["vram_bytes"], "far_field": meta["far_field"], "floor": meta["floor"],
+                  "sparse_grid_resolution": S,
                   "triplane_resolution": T, "n_macroblocks": meta["n_macroblocks"]})
     man = manifest_for(blocks, demo_mlp(0), handover, T)
     from workers import package
@@ -261,7 +266,7 @@ def manifest_for(blocks: list[dict], mlp: dict, handover: float, T: int) -> dict
                        "n_blocks": len(mine), "voxel_size": 4.0 / (T * mine[0]["scale"]),
                        "handover_distance": float(handover) if lv == 0 else None})
     keys = ("id", "level", "ij", "cell", "owned", "z_range", "center", "scale", "parent", "children", "assets", "files",
-            "bytes", "vram_bytes", "far_field", "sparse_grid_resolution", "triplane_resolution", "n_macroblocks")
+            "bytes", "vram_bytes", "far_field", "floor", "sparse_grid_resolution", "triplane_resolution", "n_macroblocks")
     K = intrinsics(320, 240, 50.0)
     c2w = look_at(DEFAULT_EYE, DEFAULT_TARGET)
     return {

@@ -60,6 +60,12 @@ Per block (any order; the blend below fixes the order):
    ``vis = exp(-sum of sigma Delta of earlier kept samples)`` (cumulative sums, float64); a sample
    is processed only while ``vis > 1/255`` (early termination, per block);
    ``C_k += vis alpha rgb``, ``F_k += vis alpha features``; block alpha ``a_k = 1 - vis_final``.
+7b. Floor (a block with ``floor``, docs/format.md §3): where the ray goes down through the floor's
+   plane ``z = floor.z`` (world) inside ``floor.rect`` at local ``t_f`` with ``t0 < t_f < t1``, the
+   interval of rule 1 ends at ``t_f`` (rules 2-7 run on ``[t0, t_f]``) and the floor is an opaque
+   last sample: ``C_k += vis_final rgb_f``, ``F_k += vis_final f_f``, ``a_k = 1``, with
+   ``(rgb_f, f_f) = byte / 255`` of the floor texture, bilinear over texel centres at the
+   crossing's world (x, y), indices clamped to the texture (:func:`floor_lookup`).
 
 Blend and shading, per pixel:
 
@@ -99,6 +105,7 @@ __all__ = [
     "VIEWER_FROM_TRAINING", "PLANE_AXES", "OCCUPANCY_FACTORS", "CHANNELS", "BakedBlock", "RenderSettings",
     "grid_lookup", "plane_lookup", "field_values", "occupied", "march", "deferred_mlp", "camera_rays",
     "render_rays", "render_camera", "block_interval", "value_ranges", "lod_cut", "baked_field_fn",
+    "Floor", "floor_crossing", "floor_lookup",
 ]
 
 VIEWER_FROM_TRAINING = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
@@ -111,6 +118,21 @@ CHANNELS = ("density", "r", "g", "b", "f0", "f1", "f2", "f3")
 T_FAR = 1e7
 
 _M = torch.tensor(VIEWER_FROM_TRAINING, dtype=torch.float64)
+
+
+@dataclass(frozen=True)
+class Floor:
+    """An opaque floor under a block's ground (rule 7b): where a ray that the fields left partly
+    transparent reaches it, the rest of the ray takes the floor's colour instead of the background.
+
+    ``z``: world height of the plane; ``rect``: world (xmin, xmax, ymin, ymax) it covers (the
+    block's cell); ``texels`` (H, W, 7) uint8: rgb and 4 features after activation, row = y,
+    column = x, texel (i, j) centred at ``(xmin + (j + 0.5) w, ymin + (i + 0.5) h)``.
+    """
+
+    z: float
+    rect: tuple[float, float, float, float]
+    texels: np.ndarray
 
 
 @dataclass
@@ -138,6 +160,7 @@ class BakedBlock:
     owned: tuple[float, float, float, float] = (-math.inf, math.inf, -math.inf, math.inf)
     block_id: str = ""
     level: int = 0
+    floor: Floor | None = None
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -175,6 +198,7 @@ class RenderSettings:
     mlp_input_zero: float = 0.1 / 255.0
     t_far: float = T_FAR            # local units
     density_clamp: tuple[float, float] | None = (-14.0, 14.0)  # as trained (citymath.field); MERF: None
+    floor: bool = True              # rule 7b (False: the fields alone, e.g. to count their holes)
     chunk: int = 1 << 20            # samples per dense chunk (memory only; no effect on results)
 
 
@@ -464,6 +488,44 @@ def block_interval(o_world, d_world, t_near_world, center, scale, owned, t_far: 
     return o_l, d, t0, t1
 
 
+def floor_crossing(floor: Floor, o_world, d_world, t0, t1, scale: float):
+    """Rule 7b's clip: (t1 (R,) with the floor's crossing where the ray meets it, hit (R,) bool,
+    world xy (R, 2) of the crossing). ``t0``/``t1`` local (world t times ``scale``).
+
+    Example: a ray from (0, 0, 10) straight down, floor z = -1 over [-5, 5]^2, scale 0.1,
+    t in [0, 2]: it crosses at world t = 11, local 1.1, so t1 = 1.1, hit, xy = (0, 0).
+    """
+    o = np.asarray(o_world, dtype=np.float64)
+    d = np.asarray(d_world, dtype=np.float64)
+    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    down = (d[:, 2] < 0.0) & (o[:, 2] > floor.z)
+    t_w = np.where(down, (floor.z - o[:, 2]) / np.where(down, d[:, 2], -1.0), np.inf)
+    xy = o[:, :2] + np.where(np.isfinite(t_w), t_w, 0.0)[:, None] * d[:, :2]
+    x0, x1, y0, y1 = floor.rect
+    t_l = t_w * float(scale)
+    hit = (down & (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
+           & (t_l > np.asarray(t0)) & (t_l < np.asarray(t1)))
+    return np.where(hit, t_l, t1), hit, xy
+
+
+def floor_lookup(floor: Floor, xy) -> np.ndarray:
+    """Rule 7b's values (N, 7) in [0, 1] (rgb, 4 features) at world points (N, 2): bilinear over
+    texel centres, indices clamped to the texture. Example: a 1 x 2 texture with bytes 0 and 255
+    over x in [0, 2] reads 0.5 at x = 1 and 0 at x = 0.2 (left of the first centre, clamped)."""
+    tex = floor.texels.astype(np.float64) / 255.0
+    h, w = tex.shape[:2]
+    x0, x1, y0, y1 = floor.rect
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    u = np.clip((xy[:, 0] - x0) / (x1 - x0) * w - 0.5, 0.0, w - 1.0)
+    v = np.clip((xy[:, 1] - y0) / (y1 - y0) * h - 0.5, 0.0, h - 1.0)
+    j0 = np.minimum(np.floor(u).astype(np.int64), w - 1)
+    i0 = np.minimum(np.floor(v).astype(np.int64), h - 1)
+    j1, i1 = np.minimum(j0 + 1, w - 1), np.minimum(i0 + 1, h - 1)
+    fu, fv = (u - j0)[:, None], (v - i0)[:, None]
+    return ((1 - fv) * ((1 - fu) * tex[i0, j0] + fu * tex[i0, j1])
+            + fv * ((1 - fu) * tex[i1, j0] + fu * tex[i1, j1]))
+
+
 def baked_field_fn(block: BakedBlock) -> FieldFn:
     """field_fn for :func:`march` reading a baked block (training-frame points -> viewer lookups).
     Same result as :func:`field_values`, evaluating textures only where the viewer samples."""
@@ -526,7 +588,8 @@ def render_rays(blocks: Sequence[BakedBlock], o_world, d_world, t_near_world, ca
     list aligned with ``blocks`` (per-block MLPs before joint refinement: each pixel uses the MLP
     of the block with the largest blend weight ``prod_{j<k}(1 - a_j) a_k``, the first block in
     order when all are 0), or None (no MLP). Returns ``rgb`` (final, unclipped), ``diffuse`` (C'
-    incl. background), ``features``, ``alpha`` (1 - V), ``dominant_block``, each (R, ...).
+    incl. background), ``features``, ``alpha`` (1 - V), ``alpha_fields`` (the fields' own
+    opacity, up to the floors: where the fields alone leave the ray open), ``dominant_block``, each (R, ...).
     """
     from citymath.geometry import visibility_order
 
@@ -540,6 +603,7 @@ def render_rays(blocks: Sequence[BakedBlock], o_world, d_world, t_near_world, ca
     C = np.zeros((r, 3))
     F = np.zeros((r, 4))
     V = np.ones(r)
+    V_fields = np.ones(r)
     best_w = np.full(r, -1.0)
     best_k = np.zeros(r, dtype=np.int64)
     for k in order:
@@ -547,7 +611,17 @@ def render_rays(blocks: Sequence[BakedBlock], o_world, d_world, t_near_world, ca
         o_l, d_l, t0, t1 = block_interval(o_world, d_world, t_near_world, b.center, b.scale, b.owned, settings.t_far)
         step = b.voxel_size_to_use / settings.step_mult
         fn = field_fns[k] if field_fns is not None else baked_field_fn(b)
+        on_floor = None
+        if settings.floor and b.floor is not None:
+            t1, on_floor, xy = floor_crossing(b.floor, o_world, d_world, t0, t1, b.scale)
         out = march(o_l, d_l, t0, t1, step, fn, settings)
+        V_fields = V_fields * (1.0 - out["alpha"])
+        if on_floor is not None and on_floor.any():
+            rest = (1.0 - out["alpha"][on_floor])[:, None]
+            val = floor_lookup(b.floor, xy[on_floor])
+            out["rgb"][on_floor] += rest * val[:, :3]
+            out["features"][on_floor] += rest * val[:, 3:]
+            out["alpha"][on_floor] = 1.0
         w = V * out["alpha"]
         better = w > best_w
         best_w = np.where(better, w, best_w)
@@ -566,7 +640,8 @@ def render_rays(blocks: Sequence[BakedBlock], o_world, d_world, t_near_world, ca
             sel = best_k == k
             if mlp[k] is not None:
                 rgb[sel] = diffuse[sel] + deferred_mlp(mlp[k], diffuse[sel], F[sel], d[sel], settings.mlp_input_zero)
-    return {"rgb": rgb, "diffuse": diffuse, "features": F, "alpha": 1.0 - V, "dominant_block": best_k}
+    return {"rgb": rgb, "diffuse": diffuse, "features": F, "alpha": 1.0 - V, "alpha_fields": 1.0 - V_fields,
+            "dominant_block": best_k}
 
 
 def lod_cut(blocks: Sequence[dict], levels: Sequence[dict], cam_pos) -> list[int]:

@@ -878,7 +878,8 @@ def _html_package(table: dict) -> list[str]:
          f"trained composite {_fmt(q.get('trained_psnr'))} dB ({_fmt(q.get('baked_minus_trained_db'))} dB)"
          + (f"; off the capture path: baked {_fmt(q.get('baked_psnr_offpath'))} dB, trained "
             f"{_fmt(q.get('trained_psnr_offpath'))} dB" if q.get("views_offpath") else "")
-         + f"; background pixels inside the footprint {q.get('background_px_in_footprint', 'n/a')}; "
+         + f"; background pixels inside the footprint {q.get('background_px_in_footprint', 'n/a')} "
+         f"(the fields' own, before the blocks' floors: {q.get('background_px_in_footprint_fields', 'n/a')}); "
          f"{_bytes((pkg.get('totals') or {}).get('bytes'))}, "
          f"VRAM {_bytes((pkg.get('totals') or {}).get('vram_bytes'))}.</p>"]
     if pkg["views"]:
@@ -888,7 +889,8 @@ def _html_package(table: dict) -> list[str]:
                                ("psnr", "baked dB"), ("psnr_quarter", "baked dB (1/4)"),
                                ("psnr_trained", "trained dB"),
                                ("psnr_baked_vs_trained", "baked vs trained dB"),
-                               ("background_px_in_footprint", "holes px")]))
+                               ("background_px_in_footprint", "holes px"),
+                               ("background_px_in_footprint_fields", "fields' holes px")]))
     return s
 
 

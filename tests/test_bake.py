@@ -372,3 +372,46 @@ def test_a_bake_below_min_psnr_fails_naming_the_block():
     bake.check_fidelity(m, 0.0)  # 0: never
     bake.check_fidelity({**m, "psnr_baked_vs_trained": 28.0}, 25.0)
     bake.check_fidelity({**m, "psnr_baked_vs_trained": None}, 25.0)  # no eval views: nothing to judge
+
+
+def test_fill_by_weight_keeps_weighted_texels_and_fills_the_rest():
+    v = np.zeros((2, 2, 1))
+    v[0, 0] = 0.7
+    w = np.array([[1.0, 0.0], [0.0, 0.0]])
+    assert np.allclose(bake.fill_by_weight(v, w, np.array([0.1])), 0.7)  # the docstring's example
+    rng = np.random.default_rng(0)
+    v = rng.random((13, 7, 3))
+    assert np.allclose(bake.fill_by_weight(v, np.ones((13, 7)), np.zeros(3)), v)
+    assert np.allclose(bake.fill_by_weight(v, np.zeros((13, 7)), np.array([0.2, 0.3, 0.4])), [0.2, 0.3, 0.4])
+    half = rng.random((13, 7)) > 0.5
+    out = bake.fill_by_weight(np.full((13, 7, 1), 0.6), half.astype(float), np.zeros(1))
+    assert np.allclose(out, 0.6)  # a constant field stays constant where it is open
+
+
+def test_the_floor_is_baked_from_what_lies_above_it_and_round_trips(tmp_path):
+    o, d = ring_rays()
+    cell = (-1.0, 1.0, -1.0, 1.0)
+    # a red disc lying on the ground over the (+x, +y) quadrant and nothing else
+    src = bake.AnalyticSource(spheres=[((0.5, 0.5, 0.0), 0.3, (6.0, -6.0, -6.0))])
+    recipe = bake.Recipe(eval_max_views=0, floor_resolution=32)
+    m = bake.bake_block(src, tmp_path / "f", recipe, o_world=o, d_world=d, owned=cell, floor_at=(cell, 0.0))
+    meta = json.loads((tmp_path / "f" / "block.json").read_text())
+    assert {"floor_rgb.png", "floor_features.png"} <= set(meta["files"])
+    voxel = 4.0 / 64  # T = 64, scale 1
+    assert meta["floor"] == {"z": pytest.approx(-4 * voxel), "rect": [-1.0, 1.0, -1.0, 1.0], "width": 32, "height": 32}
+    assert 0.8 < m["floor_open_fraction"] < 1.0 and m["bytes_by_kind"]["floor"] > 0
+    blk = bake.load_baked_block(tmp_path / "f")
+    t = blk.floor.texels
+    assert t.shape == (32, 32, 7) and blk.floor.z == pytest.approx(-0.25)
+    assert t[24, 24, 0] > 200 and t[24, 24, 1] < 40  # row = y, column = x: the disc is red from above
+    assert (t[..., 0] > 150).all()  # the open rest is filled from it, not left white
+    # an outer block's floor reaches floor_margin voxels past its cell where the owned box is open
+    m2 = bake.bake_block(src, tmp_path / "g", recipe, o_world=o, d_world=d, owned=(None, 1.0, -1.0, 1.0),
+                         floor_at=(cell, 0.0))
+    f2 = json.loads((tmp_path / "g" / "block.json").read_text())["floor"]
+    assert f2["rect"] == [pytest.approx(-1.0 - 32 * voxel), 1.0, -1.0, 1.0]
+    assert (f2["width"], f2["height"]) == (32, 16) and m2["floor_texels"] == 32 * 16  # 32 along the longer side
+    # without the recipe's floor, none
+    bake.bake_block(src, tmp_path / "h", bake.Recipe(eval_max_views=0, floor=False), o_world=o, d_world=d,
+                    owned=cell, floor_at=(cell, 0.0))
+    assert bake.load_baked_block(tmp_path / "h").floor is None

@@ -190,3 +190,58 @@ def test_baked_analytic_scene_matches_direct_rendering(tmp_path):
     psnr = -10 * math.log10(float((err ** 2).mean()))
     assert psnr >= 30.0, psnr
     assert err.mean() <= 0.02
+
+
+def test_floor_crossing_and_lookup_follow_their_examples():
+    fl = br.Floor(z=-1.0, rect=(-5.0, 5.0, -5.0, 5.0), texels=np.zeros((2, 2, 7), np.uint8))
+    o = np.array([[0, 0, 10.0], [0, 0, 10.0], [0, 0, -2.0], [40, 0, 10.0], [0, 0, 10.0]])
+    d = np.array([[0, 0, -1.0], [0, 0, 1.0], [0, 0, -1.0], [0, 0, -1.0], [0.28, 0, -0.96]])
+    t1, hit, xy = br.floor_crossing(fl, o, d, np.zeros(5), np.full(5, 2.0), 0.1)
+    # straight down: local 1.1; going up, starting under the floor, crossing outside: no floor
+    assert hit.tolist() == [True, False, False, False, True]
+    assert t1[0] == pytest.approx(1.1) and xy[0] == pytest.approx([0.0, 0.0]) and t1[1:4].tolist() == [2.0] * 3
+    assert t1[4] == pytest.approx(1.1 / 0.96) and xy[4] == pytest.approx([0.28 * 11 / 0.96, 0.0])
+    # a crossing after the block's interval (the ray has left the block) is not this block's
+    assert not br.floor_crossing(fl, o[:1], d[:1], np.zeros(1), np.full(1, 1.0), 0.1)[1].any()
+    tex = np.zeros((1, 2, 7), np.uint8)
+    tex[0, 1] = 255
+    f2 = br.Floor(z=0.0, rect=(0.0, 2.0, 0.0, 1.0), texels=tex)
+    v = br.floor_lookup(f2, [[1.0, 0.5], [0.2, 0.5], [1.9, 0.9], [0.75, 0.1]])
+    assert v[:, 0] == pytest.approx([0.5, 0.0, 1.0, 0.25])
+
+
+def _look_at(eye, target):
+    eye = np.asarray(eye, dtype=np.float64)
+    f = np.asarray(target, dtype=np.float64) - eye
+    f /= np.linalg.norm(f)
+    r = np.cross(f, [0, 0, 1.0])
+    r /= np.linalg.norm(r)
+    return np.column_stack([r, np.cross(f, r), f, eye])
+
+
+def test_a_floor_ends_the_rays_the_fields_leave_open_and_keeps_the_rest():
+    cell = (-1.0, 1.0, -1.0, 1.0)
+    K = np.array([[16.0, 0, 12], [0, 16.0, 9], [0, 0, 1]])
+    c2w = _look_at((0.0, -1.2, 0.9), (0.0, 0.0, -0.1))
+    tex = np.zeros((4, 4, 7), np.uint8)
+    tex[..., :3] = (40, 200, 90)
+    fl = br.Floor(z=-0.2, rect=cell, texels=tex)
+    sphere = bake.AnalyticSource(spheres=[((0.0, 0.0, 0.1), 0.9, (1.0, 0.0, 0.0))])
+    for src in (bake.AnalyticSource(spheres=[]), sphere):
+        blk = br.BakedBlock(32, 64, 8, (-14, 14), (-7, 7), None, None, None, {}, {}, owned=cell, floor=fl)
+        fn = bake.source_field_fn(src)
+        on = br.render_camera([blk], K, c2w, 24, 18, None, br.RenderSettings(near=0.0), field_fns=[fn])
+        off = br.render_camera([blk], K, c2w, 24, 18, None, br.RenderSettings(near=0.0, floor=False), field_fns=[fn])
+        _, hit, _ = br.floor_crossing(fl, *br.camera_rays(K, c2w, 24, 18, 0.0)[:2], np.zeros(24 * 18),
+                                      np.full(24 * 18, 1e7), 1.0)
+        hit = hit.reshape(18, 24)
+        assert 50 < hit.sum() < 24 * 18
+        assert (on["alpha"][hit] == 1.0).all() and np.allclose(on["alpha"][~hit], off["alpha"][~hit])
+        # the fields' own opacity: up to the floor (where they end), all of it elsewhere
+        assert np.allclose(on["alpha_fields"][~hit], off["alpha"][~hit])
+        assert (on["alpha_fields"] <= off["alpha"] + 1e-12).all()
+        if not src.spheres:  # nothing but the floor: its colour wherever the ray meets it
+            assert np.allclose(on["rgb"][hit], tex[0, 0, :3] / 255.0, atol=1e-12)
+            assert np.allclose(on["rgb"][~hit], 1.0) and (on["alpha_fields"] == 0).all()
+    solid = off["alpha"] > 0.99  # on the sphere the floor changes next to nothing
+    assert solid.sum() > 20 and np.abs(on["rgb"][solid] - off["rgb"][solid]).max() < 0.02

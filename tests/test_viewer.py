@@ -41,6 +41,7 @@ CAMERAS = {  # name: (eye, target); levels the LOD rule must pick
     "overview": ((7.0, -7.0, 5.5), (0.0, 0.0, 0.2)),        # level 1 only
     "mixed": ((-4.5, -4.5, 1.2), (1.0, 1.0, 0.0)),          # level 0 near, level 1 far
     "street": ((0.3, -1.0, 0.5), (0.6, 1.5, 0.4)),          # level 0 only
+    "shaft": ((1.2, -1.6, 1.3), (vs.PIT[0], vs.PIT[1], 0.0)),  # level 0, down the shaft to the floor
 }
 PSNR_MIN = 35.0
 
@@ -126,7 +127,7 @@ def test_render_matches_reference(shared_page, scene, name):
     assert set(st["cut"]) == cut
     assert set(ids) <= cut
     levels = {d["level"] for d in st["drawn"]}
-    assert levels == {"overview": {1}, "mixed": {0, 1}, "street": {0}}[name]
+    assert levels == {"overview": {1}, "mixed": {0, 1}, "street": {0}, "shaft": {0}}[name]
     # the draw order is the exact visibility order of the owned rectangles
     by = {b["id"]: b for b in man["blocks"]}
     rects = [[(-math.inf if v is None else v) if i % 2 == 0 else (math.inf if v is None else v)
@@ -134,6 +135,8 @@ def test_render_matches_reference(shared_page, scene, name):
     order = visibility_order(np.asarray(eye[:2]), rects).tolist()
     assert order == list(range(len(ids))), (ids, order)
     ref = vs.reference_render(scene, ids, K, c2w)
+    if name == "shaft":  # rays down the shaft end on a floor (rule 7b): it shows, and the browser draws it
+        assert (ref["alpha_fields"] < 0.5).sum() >= 10 and (ref["alpha"] == 1.0).all()
     p = psnr_np(img, ref["rgb"])
     print(f"\n[viewer] {name}: {len(ids)} blocks drawn (levels {sorted(levels)}), PSNR {p:.1f} dB vs reference")
     assert p >= PSNR_MIN, f"{name}: PSNR {p:.2f} dB < {PSNR_MIN}"

@@ -37,10 +37,10 @@ export function parseParams(p, where) {
   return out;
 }
 
-/** Texture bytes a decoded block will allocate (what the budget counts). */
-export function gpuBytes(params, occupancy) {
+/** Texture bytes a decoded block will allocate (what the budget counts); `floorSize` [w, h] or null. */
+export function gpuBytes(params, occupancy, floorSize = null) {
   const p = params;
-  let b = 0;
+  let b = floorSize ? 2 * floorSize[0] * floorSize[1] * 4 : 0;
   if (p.T > 0) b += 2 * 3 * p.T * p.T * 4;
   if (p.S > 0) b += 2 * p.atlas[0] * p.atlas[1] * p.atlas[2] * 4 + p.N ** 3 * 3;
   for (const f of OCC_FACTORS) {
@@ -52,8 +52,9 @@ export function gpuBytes(params, occupancy) {
 
 /**
  * Fetch and decode one block folder. Returns {params, planeRGBD, planeFeat, atlasRGBD, atlasFeat,
- * index, occupancy: {f: {v, data}}, fetchedBytes, files}. `fetchFn(url) -> ArrayBuffer`; `files`
- * (the manifest's list, or null) tells whether the optional finest occupancy grid is there.
+ * index, occupancy: {f: {v, data}}, floorRGB, floorFeat, floorSize, fetchedBytes, files}.
+ * `fetchFn(url) -> ArrayBuffer`; `files` (the manifest's list, or null) tells whether the optional
+ * finest occupancy grid and the floor are there.
  */
 export async function decodeBlock(folderUrl, fetchBytes, where, files = null) {
   let fetched = 0;
@@ -97,6 +98,17 @@ export async function decodeBlock(folderUrl, fetchBytes, where, files = null) {
       expect(img, N, N * N, 'sparse_grid_block_indices.png');
       out.index = img.data;
     }));
+  }
+  if (files && files.includes('floor_rgb.png')) {  // the floor (docs/format.md §3): rgb + 255, features
+    for (const [name, key] of [['floor_rgb.png', 'floorRGB'], ['floor_features.png', 'floorFeat']]) {
+      jobs.push(png(name, 4).then((img) => {
+        if (out.floorSize && (img.width !== out.floorSize[0] || img.height !== out.floorSize[1])) {
+          throw new Error(`${where}/${name}: ${img.width}x${img.height}, expected ${out.floorSize[0]}x${out.floorSize[1]}`);
+        }
+        out.floorSize = [img.width, img.height];
+        out[key] = img.data;
+      }));
+    }
   }
   for (const f of OCC_FACTORS) {
     const v = Math.ceil(params.R / f), name = `occupancy_grid_${f}.png`;

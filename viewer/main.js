@@ -136,7 +136,7 @@ export class Viewer {
       return r.arrayBuffer();
     };
     const dec = await decodeBlock(b.url, fetchBytes, `block ${b.id}`, b.files);
-    reserve(gpuBytes(dec.params, dec.occupancy), dec.fetchedBytes);
+    reserve(gpuBytes(dec.params, dec.occupancy, dec.floorSize), dec.fetchedBytes);
     const gpu = this.renderer.uploadBlock(dec);
     return { gpu, bytes: gpu.bytes };
   }
@@ -161,6 +161,7 @@ export class Viewer {
     const { sel, draws } = this.plan(cam);
     const items = draws.map((d) => ({
       gpu: this.cache.get(d.block.id), center: d.block.center, scale: d.block.scale, clip: d.clip,
+      floor: d.block.floor,
       tint: this.levelColors ? [...LEVEL_TINTS[d.block.level % LEVEL_TINTS.length], 0.55] : [0, 0, 0, 0],
     }));
     if (this.scene.mlpMode === 'per_block' && items.length) {

@@ -164,6 +164,16 @@ export class Renderer {
     return t;
   }
 
+  _tex2D(w, h, data) {  // RGBA8, read with texelFetch (exact bilinear in the shader)
+    const gl = this.gl;
+    const t = gl.createTexture();
+    gl.bindTexture(gl.TEXTURE_2D, t);
+    gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
+    gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA8, w, h, 0, gl.RGBA, gl.UNSIGNED_BYTE, data);
+    this._nearest(gl.TEXTURE_2D);
+    return t;
+  }
+
   _dummyTextures() {
     const gl = this.gl;
     const z4 = new Uint8Array(4);
@@ -175,7 +185,8 @@ export class Renderer {
     gl.bindTexture(gl.TEXTURE_2D, tex2d);
     gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA32F, 1, 1, 0, gl.RGBA, gl.FLOAT, new Float32Array(4));
     this._nearest(gl.TEXTURE_2D);
-    return { planes, atlas, index, occ, tex2d };
+    const floor = this._tex2D(1, 1, z4);
+    return { planes, atlas, index, occ, tex2d, floor };
   }
 
   /**
@@ -201,6 +212,13 @@ export class Renderer {
       g.index = this._tex3D(gl.RGB8UI, gl.RGB_INTEGER, gl.UNSIGNED_BYTE, N, N, N, dec.index, false);
       g.textures.push(g.atlasRGBD, g.atlasFeat, g.index);
       g.bytes += 2 * W * H * D * 4 + N * N * N * 3;
+    }
+    if (dec.floorRGB) {
+      const [fw, fh] = dec.floorSize;
+      g.floorRGB = this._tex2D(fw, fh, dec.floorRGB);
+      g.floorFeat = this._tex2D(fw, fh, dec.floorFeat);
+      g.textures.push(g.floorRGB, g.floorFeat);
+      g.bytes += 2 * fw * fh * 4;
     }
     g.occ = [];
     const finest = Math.min(...Object.keys(dec.occupancy).map(Number));
@@ -339,7 +357,8 @@ export class Renderer {
     gl.uniform2f(u.uDensityClamp, dc ? dc[0] : -BIG, dc ? dc[1] : BIG);
     gl.uniform1i(u.uMaxSamples, opts.maxSamples ?? 1 << 20);
     gl.uniform1i(u.uDominance, perBlock ? 1 : 0);
-    const units = { uPlaneRGBD: 0, uPlaneFeat: 1, uAtlasRGBD: 2, uAtlasFeat: 3, uIndex: 4, uDomPrev: 10 };
+    const units = { uPlaneRGBD: 0, uPlaneFeat: 1, uAtlasRGBD: 2, uAtlasFeat: 3, uIndex: 4, uDomPrev: 10,
+      uFloorRGB: 11, uFloorFeat: 12 };
     for (const [k, v] of Object.entries(units)) gl.uniform1i(u[k], v);
     for (let l = 0; l < 5; l++) gl.uniform1i(u[`uOcc[${l}]`], 5 + l);
     this._bind(10, gl.TEXTURE_2D, perBlock ? tg.domPrev : this.dummy.tex2d);
@@ -363,6 +382,14 @@ export class Renderer {
     gl.uniform1f(u.uScale, s);
     const lb = (v, i) => (Number.isFinite(v) ? (v - dr.center[i]) * s : (v < 0 ? -BIG : BIG));
     gl.uniform4f(u.uBox, lb(dr.clip[0], 0), lb(dr.clip[1], 0), lb(dr.clip[2], 1), lb(dr.clip[3], 1));
+    const fl = dr.floor && g.floorRGB ? dr.floor : null;  // rule 7b
+    gl.uniform1i(u.uHasFloor, fl ? 1 : 0);
+    if (fl) {
+      gl.uniform1f(u.uFloorZ, (fl.z - dr.center[2]) * s);
+      gl.uniform4f(u.uFloorRect, lb(fl.rect[0], 0), lb(fl.rect[1], 0), lb(fl.rect[2], 1), lb(fl.rect[3], 1));
+    }
+    this._bind(11, gl.TEXTURE_2D, fl ? g.floorRGB : this.dummy.floor);
+    this._bind(12, gl.TEXTURE_2D, fl ? g.floorFeat : this.dummy.floor);
     const R = p.T > 0 ? p.T : p.S;
     gl.uniform1f(u.uVoxel, 4 / R);
     gl.uniform1f(u.uStep, 4 / R / (st.step_mult || 1));

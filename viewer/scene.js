@@ -68,6 +68,7 @@ export function normalizeManifest(m, baseUrl) {
       bytes: Number(first(b, ['bytes', 'disk_bytes']) ?? 0),
       vram: Number(first(b, ['vram_bytes', 'estimated_vram', 'vram', 'estimated_vram_bytes']) ?? 0),
       files: Array.isArray(b.files) ? b.files.map(String) : null,  // null: not listed, fetch all
+      floor: b.floor ? { z: num(b.floor.z, `${where}.floor.z`), rect: b.floor.rect.map((v, i) => num(v, `${where}.floor.rect[${i}]`)) } : null,
     });
   }
   for (const b of blocks.values()) {

@@ -66,6 +66,11 @@ uniform vec4 uTint;          // rgb tint, strength (level colouring)
 uniform bool uDominance;     // per-block MLPs: track the block of largest blend weight
 uniform highp sampler2D uDomPrev;  // copy of attachment 3 before this block: best w, best k, A
 uniform float uDrawIndex;
+uniform bool uHasFloor;      // rule 7b: the block's opaque floor
+uniform float uFloorZ;       // its plane, local z
+uniform vec4 uFloorRect;     // the local xy rectangle it covers: xmin, xmax, ymin, ymax
+uniform highp sampler2D uFloorRGB;   // W x H RGBA8: rgb, 255
+uniform highp sampler2D uFloorFeat;  // W x H RGBA8: 4 features
 
 layout(location = 0) out vec4 outColor;   // C_k, a_k
 layout(location = 1) out vec4 outFeat;    // F_k.xyz, a_k
@@ -73,6 +78,17 @@ layout(location = 2) out vec4 outFeat2;   // F_k.w, 0, 0, a_k
 layout(location = 3) out vec4 outDom;     // best w, best draw index, A after this block (not blended)
 
 const float BIG = 1e30;
+
+// the floor's values (rule 7b): bilinear over texel centres, indices clamped, bytes / 255
+vec4 floorFetch(highp sampler2D tex, vec2 t) {
+  vec2 hi = vec2(textureSize(tex, 0)) - 1.0;
+  t = clamp(t, vec2(0.0), hi);
+  vec2 f0 = min(floor(t), hi);
+  vec2 w = t - f0;
+  ivec2 i0 = ivec2(f0), i1 = ivec2(min(f0 + 1.0, hi));
+  return mix(mix(texelFetch(tex, i0, 0), texelFetch(tex, ivec2(i1.x, i0.y), 0), w.x),
+             mix(texelFetch(tex, ivec2(i0.x, i1.y), 0), texelFetch(tex, i1, 0), w.x), w.y);
+}
 
 // --- de-quantized lookups (rule 5), p in the asset (MERF viewer) frame, [-2, 2]^3
 ${exactFilter ? `
@@ -201,6 +217,17 @@ void main() {
   }
   float t0 = max(tn, uNear * nrm * uScale);
   float t1 = min(tf, uTFar);
+  // rule 7b: a ray going down through the floor inside its rectangle ends there
+  bool onFloor = false;
+  vec2 floorXY = vec2(0.0);
+  if (uHasFloor && d.z < 0.0 && o.z > uFloorZ) {
+    float tfl = (uFloorZ - o.z) / d.z;
+    vec2 q = o.xy + tfl * d.xy;
+    if (q.x >= uFloorRect.x && q.x <= uFloorRect.y && q.y >= uFloorRect.z && q.y <= uFloorRect.w
+        && tfl > t0 && tfl < t1) {
+      t1 = tfl; onFloor = true; floorXY = q;
+    }
+  }
   if (!(t1 > t0)) discard;
 
   // rule 2: breakpoints t0, 12 candidates, t1
@@ -333,6 +360,14 @@ void main() {
     tauSum += tau;
   }
   float a = 1.0 - exp(-tauSum);
+  if (onFloor) {
+    float rest = exp(-tauSum);
+    vec2 fsz = vec2(textureSize(uFloorRGB, 0));
+    vec2 ft = (floorXY - uFloorRect.xz) / (uFloorRect.yw - uFloorRect.xz) * fsz - 0.5;
+    C += rest * floorFetch(uFloorRGB, ft).rgb;
+    F += rest * floorFetch(uFloorFeat, ft);
+    a = 1.0;
+  }
   if (uTint.w > 0.0) C = mix(C, uTint.rgb * a, uTint.w);
   outColor = vec4(C, a);
   outFeat = vec4(F.xyz, a);

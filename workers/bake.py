@@ -12,7 +12,8 @@ docs/format.md §3, written in MERF's *viewer* axes ``viewer = M @ training``,
     plane_features_{0,1,2}.png              RGBA T x T
     occupancy_grid_{4,8,...,128}.png        RGBA, the same byte 0/1 in all channels, width v, height v*v
                                             (factor 4 is ours; MERF's viewer reads 8 to 128)
-    block.json                              ours: block id, level, local frame, owned box, M, sizes
+    floor_rgb.png, floor_features.png       ours: the floor under the cell (RGBA, row = y, column = x)
+    block.json                              ours: block id, level, local frame, owned box, M, sizes, floor
     bake_log.json                           the metrics returned by ``run`` (without the times)
 
 How (after MERF's baking; docs/design.md §8.1):
@@ -32,6 +33,10 @@ How (after MERF's baking; docs/design.md §8.1):
   repeats the neighbour's first layer), ``plane_values`` at texel centres; bytes
   ``round(255 (value - vmin) / (vmax - vmin))`` = round(255 sigmoid(raw)). Atlas padding blocks are
   raw 0 (byte 128), as GR's exporter writes them.
+* Floor (ours): the plane ``floor_depth`` voxels under the scene's ground over the block's cell
+  (``floor_margin`` voxels wider at the footprint's edge), each texel the baked block rendered
+  straight down through a slab above it; the viewer ends a ray that crosses it with that colour
+  (``citymath.baked_render`` rule 7b), so the fields' holes in the ground show ground, not sky.
 * Metrics: bytes on disk, estimated VRAM (texture bytes as MERF's viewer allocates them:
   RGB 3 + density 1 + features 4 bytes per atlas voxel and per texel, 3 bytes per block index,
   1 byte per occupancy cell, float32 MLP weight textures padded to multiples of 4), baked-vs-trained
@@ -42,6 +47,7 @@ How (after MERF's baking; docs/design.md §8.1):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import math
 import sys
@@ -61,7 +67,7 @@ from workers.common import (BadInput, Checkpointer, QualityError, add_recipe_arg
                             empty_output, load_recipe, read_json, write_json)
 
 STAGE = "bake"
-VERSION = 3  # 2: occupancy weights from the block interval's entry; 3: occupancy from every pixel
+VERSION = 4  # 2: occupancy weights from the block interval's entry; 3: occupancy from every pixel; 4: the floor
 # of the training views, the finest occupancy grid (factor 4) within the model's own occupancy
 BLOCK_FORMAT = "cityweb.baked_block/1"
 
@@ -110,6 +116,17 @@ class Recipe:
     range_density: tuple[float, float] = doc("value range of the density bytes", (-14.0, 14.0))
     range_features: tuple[float, float] = doc("value range of the rgb and feature bytes", (-7.0, 7.0))
     batch: int = doc("points per call of the submodel while baking (memory only)", 1 << 16)
+    floor: bool = doc("bake an opaque floor under the block's cell (docs/design.md §8.1): a ray that the "
+                      "fields leave open over the footprint ends on it, coloured as the fields look from "
+                      "straight above, instead of showing the background through the ground", True)
+    floor_resolution: int = doc("floor texels along the cell's longer side", 256)
+    floor_depth: float = doc("the floor's depth below the scene's ground, in voxels of the finest grid "
+                             "(rays through the fields' own ground end before it)", 4.0)
+    floor_slab: float = doc("the floor's colour is the baked block rendered straight down from this "
+                            "height above the ground (voxels of the finest grid) to the floor", 16.0)
+    floor_margin: float = doc("the floor reaches this far past the cell on the footprint's outer sides "
+                              "(voxels of the finest grid): a ray that meets the ground just inside the "
+                              "footprint at a low angle crosses the floor's plane outside it", 32.0)
 
     block: str | None = doc("block id (null: the submodel's model.json)", None)
 
@@ -129,6 +146,11 @@ class Recipe:
             raise BadInput(f"eval_scale: expected in (0, 1], got {self.eval_scale}")
         if not 0 <= self.min_psnr < 99:
             raise BadInput(f"min_psnr: expected dB in [0, 99), got {self.min_psnr}")
+        if not 2 <= self.floor_resolution <= 4096:
+            raise BadInput(f"floor_resolution: expected texels in [2, 4096], got {self.floor_resolution}")
+        if not (self.floor_depth >= 0 and self.floor_slab > 0 and self.floor_margin >= 0):
+            raise BadInput(f"floor_depth, floor_slab, floor_margin: expected >= 0, > 0 and >= 0 voxels, got "
+                           f"{self.floor_depth}, {self.floor_slab}, {self.floor_margin}")
 
 
 # --------------------------------------------------------------------------- what is baked
@@ -532,14 +554,15 @@ def occupancy_grids(alive: np.ndarray, resolution: int, source=None) -> dict[int
 
 def bake_block(source, out: Path, recipe: Recipe, *, o_world: np.ndarray, d_world: np.ndarray,
                owned=(None, None, None, None), block_id: str = "block", level: int = 0, meta: dict | None = None,
-               eval_cameras: list | None = None) -> dict:
+               eval_cameras: list | None = None, floor_at: tuple | None = None) -> dict:
     """Bake ``source`` into ``out`` (see the module doc). ``o_world``, ``d_world`` (R, 3): the
     training rays for occupancy; ``owned``: world ground box (None = unbounded); ``eval_cameras``:
-    list of ``(K, c2w, width, height, image or None)`` for the baked-vs-trained metrics.
+    list of ``(K, c2w, width, height, image or None)`` for the baked-vs-trained metrics;
+    ``floor_at``: ``(cell, ground_z)`` for the floor (None or ``recipe.floor`` false: none).
 
     The phases: :func:`bake_occupancy` (alive voxels), :func:`occupancy_grids` and
-    :func:`macroblocks`, :func:`bake_planes`, :func:`bake_atlas`, :func:`write_block`, then
-    :func:`eval_block` on the held-out views."""
+    :func:`macroblocks`, :func:`bake_planes`, :func:`bake_atlas`, :func:`bake_floor`,
+    :func:`write_block`, then :func:`eval_block` on the held-out views."""
     t_start = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -569,6 +592,17 @@ def bake_block(source, out: Path, recipe: Recipe, *, o_world: np.ndarray, d_worl
     mlp = source.mlp_weights()
     metrics["time_bake_s"] = time.perf_counter() - t0b
 
+    floor = None
+    if floor_at is not None and recipe.floor:
+        t0f = time.perf_counter()
+        baked = br.BakedBlock(sparse_grid_resolution=S, triplane_resolution=T, data_block_size=B,
+                              range_density=tuple(recipe.range_density), range_features=tuple(recipe.range_features),
+                              block_indices=index.astype(np.int16), atlas=atlas, planes=planes, occupancy=occ, mlp=mlp,
+                              center=center, scale=scale)
+        floor, open_frac = bake_floor(baked, floor_at[0], owned, floor_at[1], recipe)
+        metrics.update(floor_texels=int(floor.texels.shape[0] * floor.texels.shape[1]), floor_open_fraction=open_frac)
+        metrics["time_floor_s"] = time.perf_counter() - t0f
+
     t0w = time.perf_counter()
     block_meta = {"format": BLOCK_FORMAT, "block": block_id, "level": level, "center": center.tolist(),
                   "scale": scale, "owned": [None if v is None else float(v) for v in owned],
@@ -576,7 +610,8 @@ def bake_block(source, out: Path, recipe: Recipe, *, o_world: np.ndarray, d_worl
                   "far_field": bool(any(v is None for v in owned) or not recipe.clip_to_owned),
                   "clip_to_owned": recipe.clip_to_owned}
     metrics.update(write_block(out, recipe, S=S, T=T, B=B, R=R, atlas=atlas, index=index, planes=planes, occ=occ,
-                               mlp=mlp, n_macroblocks=len(macro_ijk), block_meta={**block_meta, **(meta or {})}))
+                               mlp=mlp, n_macroblocks=len(macro_ijk), block_meta={**block_meta, **(meta or {})},
+                               floor=floor))
     metrics["time_write_s"] = time.perf_counter() - t0w
 
     t0e = time.perf_counter()
@@ -687,23 +722,31 @@ def bake_atlas(source, macro_ijk: np.ndarray, S: int, B: int, lo: np.ndarray, hi
 
 
 def write_block(out: Path, recipe: Recipe, *, S: int, T: int, B: int, R: int, atlas: np.ndarray, index: np.ndarray,
-                planes: np.ndarray | None, occ: dict, mlp: dict, n_macroblocks: int, block_meta: dict) -> dict:
-    """The block's files (:func:`write_assets`) and ``block.json``: the file list, sizes, VRAM
-    estimate and render settings, then ``block_meta`` (the block's identity and frame); returns the
-    size metrics."""
+                planes: np.ndarray | None, occ: dict, mlp: dict, n_macroblocks: int, block_meta: dict,
+                floor: br.Floor | None = None) -> dict:
+    """The block's files (:func:`write_assets`, the floor's) and ``block.json``: the file list, sizes,
+    VRAM estimate, render settings and floor, then ``block_meta`` (the block's identity and frame);
+    returns the size metrics."""
     files = write_assets(out, S=S, T=T, B=B, atlas=atlas, index=index, planes=planes, occ=occ, mlp=mlp,
                          range_density=recipe.range_density, range_features=recipe.range_features)
+    floor_meta = None
+    if floor is not None:
+        files += write_floor(out, floor)
+        floor_meta = {"z": float(floor.z), "rect": [float(v) for v in floor.rect],
+                      "width": int(floor.texels.shape[1]), "height": int(floor.texels.shape[0])}
     disk = {name: (out / name).stat().st_size for name in files}
-    vram = estimate_vram(S=S, T=T, B=B, atlas_shape=atlas.shape[:3], mlp=mlp, R=R)
+    vram = estimate_vram(S=S, T=T, B=B, atlas_shape=atlas.shape[:3], mlp=mlp, R=R, floor=floor)
     A = B + 1
     nb = S // B
     write_json(out / "block.json", {
         "files": sorted(files), "bytes": int(sum(disk.values())), "vram_bytes": int(vram["total"]),
         "n_macroblocks": int(n_macroblocks),
-        "render": {"step_mult": recipe.step_mult, "background": list(recipe.background)}, **block_meta})
+        "render": {"step_mult": recipe.step_mult, "background": list(recipe.background)}, "floor": floor_meta,
+        **block_meta})
     kinds = {"sparse_grid": sum(v for k, v in disk.items() if k.startswith("sparse_grid")),
              "planes": sum(v for k, v in disk.items() if k.startswith("plane_")),
              "occupancy": sum(v for k, v in disk.items() if k.startswith("occupancy_grid")),
+             "floor": sum(v for k, v in disk.items() if k.startswith("floor_")),
              "json": disk.get("scene_params.json", 0)}
     return {"n_macroblocks": int(n_macroblocks), "n_macroblocks_total": int(nb ** 3),
             "macroblock_fraction": n_macroblocks / nb ** 3,
@@ -766,8 +809,17 @@ def write_assets(out: Path, *, S: int, T: int, B: int, atlas: np.ndarray, index:
     return files
 
 
-def estimate_vram(*, S: int, T: int, B: int, atlas_shape, mlp: dict, R: int) -> dict:
-    """Texture bytes as MERF's viewer allocates them (see the module doc)."""
+def write_floor(out: Path, floor: br.Floor) -> list[str]:
+    """The floor's two RGBA PNGs (row = y, column = x): rgb with alpha 255, and the 4 features."""
+    t = floor.texels
+    write_png(out / "floor_rgb.png", np.concatenate([t[..., :3], np.full_like(t[..., :1], 255)], -1))
+    write_png(out / "floor_features.png", t[..., 3:7])
+    return ["floor_rgb.png", "floor_features.png"]
+
+
+def estimate_vram(*, S: int, T: int, B: int, atlas_shape, mlp: dict, R: int, floor: br.Floor | None = None) -> dict:
+    """Texture bytes as MERF's viewer allocates them (see the module doc), and our floor's two RGBA
+    textures."""
     W, H, D = atlas_shape
     atlas = W * H * D * (3 + 1 + 4)
     nb = S // B
@@ -778,8 +830,67 @@ def estimate_vram(*, S: int, T: int, B: int, atlas_shape, mlp: dict, R: int) -> 
     for i in range(3):
         w = mlp[f"{i}_weights"]
         mlp_b += 4 * (-(-len(w) // 4) * 4) * (-(-len(w[0]) // 4) * 4)
+    floor_b = 0 if floor is None else 8 * floor.texels.shape[0] * floor.texels.shape[1]
     return {"atlas": atlas, "block_indices": index, "planes": planes, "occupancy": occ, "mlp": mlp_b,
-            "total": atlas + index + planes + occ + mlp_b}
+            "floor": floor_b, "total": atlas + index + planes + occ + mlp_b + floor_b}
+
+
+# --------------------------------------------------------------------------- the floor
+
+
+def fill_by_weight(values: np.ndarray, weight: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """Push-pull fill (H, W, C): each texel keeps ``w`` of its value (w = weight clipped to [0, 1])
+    and takes ``1 - w`` from the weighted average of the next coarser level, down to one texel,
+    whose open part is ``fallback`` (C,). Example: [[a, .], [., .]] with weight [[1, 0], [0, 0]]
+    fills every texel with a."""
+    w = np.clip(weight, 0.0, 1.0)[..., None]
+    h, wd = w.shape[:2]
+    if h == 1 and wd == 1:
+        return w * values + (1.0 - w) * fallback
+    ph, pw = h + h % 2, wd + wd % 2
+    vw = np.zeros((ph, pw, values.shape[-1]))
+    ww = np.zeros((ph, pw, 1))
+    vw[:h, :wd] = values * w
+    ww[:h, :wd] = w
+    sum4 = lambda a: a[0::2, 0::2] + a[1::2, 0::2] + a[0::2, 1::2] + a[1::2, 1::2]  # noqa: E731
+    cw = sum4(ww)
+    coarse = fill_by_weight(sum4(vw) / np.maximum(cw, 1e-12), cw[..., 0], fallback)
+    up = np.repeat(np.repeat(coarse, 2, axis=0), 2, axis=1)[:h, :wd]
+    return w * values + (1.0 - w) * up
+
+
+def bake_floor(block: br.BakedBlock, cell, owned, ground_z: float, recipe: Recipe) -> br.Floor:
+    """The block's floor (rule 7b of ``citymath.baked_render``): the plane ``floor_depth`` voxels
+    under the ground over the block's ``cell`` (world xmin, xmax, ymin, ymax), ``floor_margin``
+    voxels wider on the sides where the ``owned`` box is unbounded (the footprint's edge); its
+    texels the baked block rendered straight down through the slab from ``floor_slab`` voxels above
+    the ground to the floor, colour and features divided by the slab's opacity, open texels filled
+    from their neighbours (:func:`fill_by_weight`; none at all: the background colour). Returns the
+    floor and the share of its texels whose slab is more open than opaque (alpha < 0.5)."""
+    voxel = block.voxel_size_to_use / block.scale  # world size of a finest-grid voxel in the unit cube
+    grow = recipe.floor_margin * voxel
+    x0, x1, y0, y1 = (float(c) - grow * (o is None or not math.isfinite(o)) * (1 if i % 2 == 0 else -1)
+                      for i, (c, o) in enumerate(zip(cell, owned)))
+    z_floor = float(ground_z) - recipe.floor_depth * voxel
+    z_top = float(ground_z) + recipe.floor_slab * voxel
+    n = recipe.floor_resolution
+    long = max(x1 - x0, y1 - y0)
+    w, h = max(2, math.ceil(n * (x1 - x0) / long)), max(2, math.ceil(n * (y1 - y0) / long))
+    xs = x0 + (np.arange(w) + 0.5) * (x1 - x0) / w
+    ys = y0 + (np.arange(h) + 0.5) * (y1 - y0) / h
+    gx, gy = np.meshgrid(xs, ys)
+    o = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, z_top)], -1)
+    o_l = (o - block.center) * block.scale
+    d_l = np.broadcast_to(np.array([0.0, 0.0, -1.0]), o.shape)
+    settings = br.RenderSettings(step_mult=recipe.step_mult)
+    r = br.march(o_l, d_l, np.zeros(len(o)), np.full(len(o), (z_top - z_floor) * block.scale),
+                 block.voxel_size_to_use / recipe.step_mult, br.baked_field_fn(block), settings)
+    a = r["alpha"]
+    vals = np.concatenate([r["rgb"], r["features"]], -1) / np.maximum(a, 1e-12)[:, None]
+    fallback = np.concatenate([np.asarray(recipe.background, dtype=np.float64), np.zeros(4)])
+    filled = fill_by_weight(vals.reshape(h, w, 7), a.reshape(h, w), fallback)
+    texels = np.round(255.0 * np.clip(filled, 0.0, 1.0)).astype(np.uint8)
+    return br.Floor(z=z_floor, rect=(x0, x1, y0, y1), texels=texels), float((a < 0.5).mean())
 
 
 # --------------------------------------------------------------------------- loading
@@ -836,6 +947,15 @@ def load_baked_block(folder: Path | str) -> br.BakedBlock:
         occ[f] = img[..., 0].reshape(v, v, v).transpose(2, 1, 0) > 0
     mlp = {k: p[k] for k in ("0_weights", "1_weights", "2_weights", "0_bias", "1_bias", "2_bias")}
     meta = read_json(folder / "block.json", "block.json") if (folder / "block.json").exists() else {}
+    floor = None
+    if meta.get("floor"):
+        fm = meta["floor"]
+        rgb = read_png(folder / "floor_rgb.png", 4)
+        feat = read_png(folder / "floor_features.png", 4)
+        if rgb.shape[:2] != (fm["height"], fm["width"]) or feat.shape[:2] != rgb.shape[:2]:
+            raise BadInput(f"{folder}: floor textures are not {fm['width']}x{fm['height']}")
+        floor = br.Floor(z=float(fm["z"]), rect=tuple(float(v) for v in fm["rect"]),
+                         texels=np.concatenate([rgb[..., :3], feat], -1))
     owned = tuple(meta.get("owned", [None] * 4))
     owned = tuple((-math.inf if v is None else float(v)) if i % 2 == 0 else (math.inf if v is None else float(v))
                   for i, v in enumerate(owned))
@@ -844,7 +964,7 @@ def load_baked_block(folder: Path | str) -> br.BakedBlock:
                          block_indices=block_indices, atlas=atlas, planes=planes, occupancy=occ, mlp=mlp,
                          center=np.asarray(meta.get("center", [0.0, 0.0, 0.0]), dtype=np.float64),
                          scale=float(meta.get("scale", 1.0)), owned=owned, block_id=str(meta.get("block", "")),
-                         level=int(meta.get("level", 0)))
+                         level=int(meta.get("level", 0)), floor=floor)
 
 
 # --------------------------------------------------------------------------- metrics
@@ -870,6 +990,7 @@ def eval_block(source, folder: Path, cameras: list, owned_w, settings: br.Render
     photo there; ``psnr_baked_vs_trained_views`` per view."""
     baked = load_baked_block(folder)
     baked.owned = owned_w
+    settings = dataclasses.replace(settings, floor=False)  # the bake's fidelity to the fields alone
     mlp = baked.mlp
     err = {"bt": [0.0, 0], "bg": [0.0, 0], "tg": [0.0, 0]}
     per_view = []
@@ -959,7 +1080,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
             "children": list(block.children), "ij": list(block.ij)}
     metrics = bake_block(source, Path(out), recipe, o_world=o, d_world=d, owned=block.owned, block_id=block.id,
                          level=block.level, meta=meta, eval_cameras=_eval_views(scene, block, recipe)
-                         if recipe.eval_max_views > 0 else None)
+                         if recipe.eval_max_views > 0 else None, floor_at=(block.cell, scene.ground_z))
     check_fidelity(metrics, recipe.min_psnr)
     return metrics
 

@@ -51,8 +51,8 @@ from workers.common import (BadInput, Checkpointer, QualityError, add_recipe_arg
                             empty_output, load_recipe, read_json, write_json)
 
 STAGE = "package"
-VERSION = 3  # 2: quality at full resolution against the un-baked fields, off-path apart, holes counted;
-# 3: the manifest's frame states the contraction's formula
+VERSION = 4  # 2: quality at full resolution against the un-baked fields, off-path apart, holes counted;
+# 3: the manifest's frame states the contraction's formula; 4: block floors, the fields' own holes apart
 MANIFEST_FORMAT = "cityweb.manifest/1"
 SCHEMA_PATH = Path(__file__).resolve().parent / "schemas" / "manifest.schema.json"
 
@@ -229,7 +229,8 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
             "vram_bytes": manifest["totals"]["vram_bytes"], "deferred_mlp": dm["mode"],
             **{k: q.get(k) for k in ("baked_psnr", "trained_psnr", "baked_psnr_offpath",
                                      "trained_psnr_offpath", "baked_vs_trained_psnr", "baked_psnr_quarter",
-                                     "background_px_in_footprint", "background_px_in_footprint_trained")},
+                                     "background_px_in_footprint", "background_px_in_footprint_fields",
+                                     "background_px_in_footprint_trained")},
             "left_out": len(left_out),
             "render_s_per_view": float(np.mean(times)) if times else None, "wall_s": time.perf_counter() - t_start}
 
@@ -269,6 +270,7 @@ def copy_blocks(inputs: dict[str, Path], part, out: Path) -> tuple[list[dict], l
             "children": [c for c in b.children if c in baked], "assets": f"blocks/{_safe_name(b.id)}",
             "files": list(meta["files"]), "bytes": int(sum((dest / n).stat().st_size for n in meta["files"])),
             "vram_bytes": int(meta["vram_bytes"]), "far_field": bool(meta.get("far_field", False)),
+            "floor": meta.get("floor"),
             "sparse_grid_resolution": int(params["sparse_grid_resolution"]),
             "triplane_resolution": int(params["triplane_resolution"]), "n_macroblocks": int(meta.get("n_macroblocks", 0)),
         })
@@ -390,6 +392,7 @@ def _score_view(folder: Path, manifest: dict, blocks: list, fields: dict | None,
     holes = None if seen is None else _nearest(seen, w, h)
     if holes is not None:
         view["background_px_in_footprint"] = int((holes & (r["alpha"] < 0.5)).sum())
+        view["background_px_in_footprint_fields"] = int((holes & (r["alpha_fields"] < 0.5)).sum())
     ids = [b["id"] for b in manifest["blocks"]]
     if fields is not None and all(fields.get(b) is not None for b in r["blocks"]):
         cut = [ids.index(b) for b in r["blocks"]]
@@ -400,8 +403,8 @@ def _score_view(folder: Path, manifest: dict, blocks: list, fields: dict | None,
                               field_fns=[fields[b] for b in r["blocks"]])
         view["psnr_trained"] = psnr_np(rt["rgb"], gt)
         view["psnr_baked_vs_trained"] = psnr_np(r["rgb"], rt["rgb"])
-        if holes is not None:  # holes the fields themselves have (training), not the bake
-            view["background_px_in_footprint_trained"] = int((holes & (rt["alpha"] < 0.5)).sum())
+        if holes is not None:  # holes the trained fields themselves have, without the bake's floors
+            view["background_px_in_footprint_trained"] = int((holes & (rt["alpha_fields"] < 0.5)).sum())
     return view
 
 
@@ -445,7 +448,7 @@ def _quality(views: list[dict], scale: float) -> dict:
     scored = [v["psnr_baked_vs_trained"] for v in views if "psnr_baked_vs_trained" in v]
     if scored:
         out["baked_vs_trained_psnr"] = float(np.mean(scored))
-    for key in ("background_px_in_footprint", "background_px_in_footprint_trained"):
+    for key in ("background_px_in_footprint", "background_px_in_footprint_fields", "background_px_in_footprint_trained"):
         holes = [v[key] for v in views if key in v]
         if holes:
             out[key] = int(sum(holes))
