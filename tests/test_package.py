@@ -133,6 +133,24 @@ def test_package_writes_a_valid_manifest_and_the_viewer_layout(world, tmp_path):
     assert far["blocks"] == ["L1_0_0"]
 
 
+def test_the_blocks_floors_travel_into_the_manifest_and_back(world, tmp_path):
+    root, _ = world
+    o, d = br.camera_rays(K, look_at((4.0, 0.0, 2.5)), W, H, 0.0)[:2]
+    floored = {}
+    for b, v in BLOCKS.items():
+        bake.bake_block(source_for(b), tmp_path / b, bake.Recipe(eval_max_views=0, floor_resolution=16), o_world=o,
+                        d_world=d, owned=v[3], block_id=b, level=v[0], floor_at=(v[2], 0.0))
+        floored[f"block:{b}"] = tmp_path / b
+    package.run(package.Recipe(eval_max_views=0), {"scene": root / "scene", "partition": root / "part", **floored},
+                tmp_path / "out")
+    man, blocks = package.load_scene_blocks(tmp_path / "out")  # the packaged folders hold no block.json
+    for entry, blk in zip(man["blocks"], blocks):
+        own = json.loads((tmp_path / entry["id"] / "block.json").read_text())["floor"]
+        assert entry["floor"] == own and {"floor_rgb.png", "floor_features.png"} <= set(entry["files"])
+        src = bake.load_baked_block(tmp_path / entry["id"]).floor
+        assert blk.floor.z == src.z and blk.floor.rect == src.rect and (blk.floor.texels == src.texels).all()
+
+
 def test_per_block_mlps_without_refinement(world, tmp_path):
     root, baked = world
     other = root / "L0_1_0_seed1"

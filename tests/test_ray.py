@@ -54,6 +54,10 @@ def test_embedded_run_then_rerun_from_cache(tmp_path):
     assert "(cache)" in second.stdout  # no Ray needed when everything is stored
     status = orchestrator("status", str(cfg), cwd=tmp_path, env=env)
     assert status.returncode == 0 and "succeeded" in status.stdout
+    # the held-out view sees the footprint through fields of 12 steps (fog); the blocks' floors
+    # leave no background there (docs/design.md §8.1), whatever the fields left open
+    quality = json.loads((tmp_path / "scenes" / "tiny" / "manifest.json").read_text())["quality"]
+    assert quality["background_px_in_footprint"] == 0 and "background_px_in_footprint_fields" in quality
     if browser:
         check = tmp_path / "scenes" / "tiny" / "check"
         rows = json.loads((check / "browser_vs_reference.json").read_text())["views"]

@@ -896,6 +896,19 @@ def bake_floor(block: br.BakedBlock, cell, owned, ground_z: float, recipe: Recip
 # --------------------------------------------------------------------------- loading
 
 
+def load_floor(folder: Path | str, floor_meta: dict | None) -> br.Floor | None:
+    """The floor of a block folder as ``block.json`` or a manifest entry describes it (None: none)."""
+    if not floor_meta:
+        return None
+    folder = Path(folder)
+    rgb = read_png(folder / "floor_rgb.png", 4)
+    feat = read_png(folder / "floor_features.png", 4)
+    if rgb.shape[:2] != (floor_meta["height"], floor_meta["width"]) or feat.shape[:2] != rgb.shape[:2]:
+        raise BadInput(f"{folder}: floor textures are not {floor_meta['width']}x{floor_meta['height']}")
+    return br.Floor(z=float(floor_meta["z"]), rect=tuple(float(v) for v in floor_meta["rect"]),
+                    texels=np.concatenate([rgb[..., :3], feat], -1))
+
+
 def load_baked_block(folder: Path | str) -> br.BakedBlock:
     """Read a baked block folder back into arrays (only the files; block.json is optional)."""
     folder = Path(folder)
@@ -947,15 +960,7 @@ def load_baked_block(folder: Path | str) -> br.BakedBlock:
         occ[f] = img[..., 0].reshape(v, v, v).transpose(2, 1, 0) > 0
     mlp = {k: p[k] for k in ("0_weights", "1_weights", "2_weights", "0_bias", "1_bias", "2_bias")}
     meta = read_json(folder / "block.json", "block.json") if (folder / "block.json").exists() else {}
-    floor = None
-    if meta.get("floor"):
-        fm = meta["floor"]
-        rgb = read_png(folder / "floor_rgb.png", 4)
-        feat = read_png(folder / "floor_features.png", 4)
-        if rgb.shape[:2] != (fm["height"], fm["width"]) or feat.shape[:2] != rgb.shape[:2]:
-            raise BadInput(f"{folder}: floor textures are not {fm['width']}x{fm['height']}")
-        floor = br.Floor(z=float(fm["z"]), rect=tuple(float(v) for v in fm["rect"]),
-                         texels=np.concatenate([rgb[..., :3], feat], -1))
+    floor = load_floor(folder, meta.get("floor"))
     owned = tuple(meta.get("owned", [None] * 4))
     owned = tuple((-math.inf if v is None else float(v)) if i % 2 == 0 else (math.inf if v is None else float(v))
                   for i, v in enumerate(owned))

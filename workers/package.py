@@ -51,8 +51,9 @@ from workers.common import (BadInput, Checkpointer, QualityError, add_recipe_arg
                             empty_output, load_recipe, read_json, write_json)
 
 STAGE = "package"
-VERSION = 4  # 2: quality at full resolution against the un-baked fields, off-path apart, holes counted;
-# 3: the manifest's frame states the contraction's formula; 4: block floors, the fields' own holes apart
+VERSION = 5  # 2: quality at full resolution against the un-baked fields, off-path apart, holes counted;
+# 3: the manifest's frame states the contraction's formula; 4: block floors, the fields' own holes apart;
+# 5: the quality renders read the floors from the manifest (4 rendered without them)
 MANIFEST_FORMAT = "cityweb.manifest/1"
 SCHEMA_PATH = Path(__file__).resolve().parent / "schemas" / "manifest.schema.json"
 
@@ -125,8 +126,8 @@ def load_manifest(folder: Path | str) -> dict:
 
 
 def load_scene_blocks(folder: Path | str, manifest: dict | None = None) -> tuple[dict, list[br.BakedBlock]]:
-    """The manifest and every block as a ``BakedBlock`` (frame and owned box from the manifest)."""
-    from workers.bake import load_baked_block
+    """The manifest and every block as a ``BakedBlock`` (frame, owned box and floor from the manifest)."""
+    from workers.bake import load_baked_block, load_floor
 
     folder = Path(folder)
     manifest = manifest or load_manifest(folder)
@@ -137,6 +138,7 @@ def load_scene_blocks(folder: Path | str, manifest: dict | None = None) -> tuple
         bb.scale = float(b["scale"])
         bb.owned = _owned_inf(b["owned"])
         bb.block_id, bb.level = b["id"], int(b["level"])
+        bb.floor = load_floor(folder / b["assets"], b.get("floor"))
         blocks.append(bb)
     return manifest, blocks
 
