@@ -142,6 +142,8 @@ COARSE_SURFACE_FACTOR = 2.0       # per level of detail: a coarse block's occupa
                                   # the alive samples of a level finer, at the same lattice (toycity L1_0_0:
                                   # 1.80M alive voxels, 30.9M samples; its children 0.71-1.03M, 7.9-12.1M)
 BAKE_WORKING_GB = 1.0             # bake's working set besides the field and the atlases, not itemized yet
+FLOOR_S_PER_SAMPLE = 4e-6         # the floor's straight-down render of the baked block, per sample
+                                  # (2.1-7.3 us on the demo and town blocks, AMD EPYC, 2 cores shared)
                                   # (float64 field values on the lattice, the occupancy renders): the
                                   # demo's level-0 bakes peak at 1.5-1.7 GB, its coarse one at 3.0 GB
 PACKAGE_FIXED_S = 6.0             # package: manifest, schema check, copying the baked folders
@@ -492,8 +494,8 @@ def refine_cost(cfg, res, blocks: list[BlockLoad], train_pixels: float, n_levels
 def bake_cost(cfg, res, block: BlockLoad, width: int = 0, height: int = 0) -> dict[str, float]:
     """One bake task (workers/bake.py): the field at the occupied macroblocks' voxels and the
     alive triplane texels (forward only), after rendering every pixel of the block's training views
-    (up to ``occupancy_max_rays``); then baked and trained renders of ``eval_max_views`` held-out
-    views of ``width`` x ``height`` at ``eval_scale``."""
+    (up to ``occupancy_max_rays``); the floor's render of the baked block; then baked and trained
+    renders of ``eval_max_views`` held-out views of ``width`` x ``height`` at ``eval_scale``."""
     r, br = cfg.train, cfg.bake
     u = _Unit(r, res)
     S = br.sparse_grid_resolution or r.grid_resolution
@@ -505,9 +507,11 @@ def bake_cost(cfg, res, block: BlockLoad, width: int = 0, height: int = 0) -> di
     occ_s = min(br.occupancy_max_rays, view_px) * u.ray_fwd() * surf
     field_s = points * u.s / 3.0
     eval_s = br.eval_max_views * 2 * width * height * br.eval_scale ** 2 * u.ray_fwd()
+    floor_s = (br.floor_resolution ** 2 * (br.floor_depth + br.floor_slab) * br.step_mult * FLOOR_S_PER_SAMPLE
+               if br.floor else 0.0)
     P = n_parameters(r)
     batch = br.batch * activation_bytes_per_sample(r) / 3.0
-    return {"seconds": occ_s + field_s + eval_s + 4.0 * P / STORE_BYTES_PER_S,
+    return {"seconds": occ_s + field_s + eval_s + floor_s + 4.0 * P / STORE_BYTES_PER_S,
             "device_bytes": _dev(4.0 * P + batch, u.gpu) if u.gpu else 0.0,
             "host_bytes": (HOST_RUNTIME_GB + BAKE_WORKING_GB * surf) * GB + 4.0 * P + S**3 * mb * 8 * 1.3
             + 3 * T**2 * 8,
