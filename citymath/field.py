@@ -221,6 +221,15 @@ class MERFField(nn.Module):
         self._tables = (key, (grid, planes))
         return grid, planes
 
+    def _density_tables(self):
+        """The density channel of :meth:`lattice_tables`, contiguous (kept with them): a density-only
+        lookup gathers one value per corner instead of eight."""
+        grid, planes = self.lattice_tables()
+        cached = getattr(self, "_dtables", None)
+        if cached is None or cached[0] is not grid:
+            self._dtables = (grid, (grid[..., :1].contiguous(), [t[..., :1].contiguous() for t in planes]))
+        return self._dtables[1]
+
     def _tables_usable(self) -> bool:
         """The fast path serves evaluation of a frozen field: no autograd, no trainable parameter."""
         return not torch.is_grad_enabled() and not any(p.requires_grad for p in self.parameters())
@@ -233,7 +242,7 @@ class MERFField(nn.Module):
         res = table.shape[0]
         i0, f, _ = cls._lattice(p, res)
         i0 = i0.long()
-        flat = table.view(-1, N_CHANNELS)
+        flat = table.view(-1, table.shape[-1])
         strides = [res ** (dim - 1 - a) for a in range(dim)]
         out = 0.0
         for c in range(2 ** dim):
@@ -270,6 +279,14 @@ class MERFField(nn.Module):
         return sigma, torch.sigmoid(v[:, 1:4]), torch.sigmoid(v[:, 4:8])
 
     def density(self, p_contracted: torch.Tensor) -> torch.Tensor:
+        """(N, 3) -> sigma (N,), as ``activate(values(p))[0]``; a frozen lattice field reads only the
+        density channel of its tables (the same arithmetic per channel: the same numbers)."""
+        if self.cfg.simulate_lattice and self._tables_usable():
+            grid, planes = self._density_tables()
+            v = self._interpolate(grid, p_contracted)
+            for k, table in enumerate(planes):
+                v = v + self._interpolate(table, p_contracted[:, list(PLANE_AXES[k])])
+            return torch.exp(v[:, 0].clamp(RANGE_DENSITY[0], RANGE_DENSITY[1]) - 1.0)
         return self.activate(self.values(p_contracted))[0]
 
 
@@ -309,6 +326,14 @@ class SubModel(nn.Module):
             self.occupancy = OccupancyGrid(occ.resolution, occ.step, occ.threshold, dev)
             self.occupancy.load_state_dict(sd)
         return out
+
+    def density_weights(self, origins: torch.Tensor, dirs: torch.Tensor, t_min: torch.Tensor | float = 0.0):
+        """(samples, sigma, weights) of :meth:`render_rays` without autograd, and nothing else (no
+        colour, no deferred MLP): what the bake's occupancy needs, the same numbers."""
+        samples = sample_rays(origins, dirs, self.step, self.occupancy, None, t_min=t_min)
+        sigma = self.field.density(samples.positions)
+        weights, _, _ = weights_from_density(sigma, samples.delta, samples.ray_indices, origins.shape[0])
+        return samples, sigma, weights
 
     def render_rays(self, origins: torch.Tensor, dirs: torch.Tensor, background: torch.Tensor | float = 1.0,
                     jitter: torch.Tensor | None = None, early_stop: float = 1e-4, use_occupancy: bool = True,

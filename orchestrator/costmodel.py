@@ -514,7 +514,7 @@ def bake_cost(cfg, res, block: BlockLoad, width: int = 0, height: int = 0) -> di
     return {"seconds": occ_s + field_s + eval_s + floor_s + 4.0 * P / STORE_BYTES_PER_S,
             "device_bytes": _dev(4.0 * P + batch, u.gpu) if u.gpu else 0.0,
             "host_bytes": (HOST_RUNTIME_GB + BAKE_WORKING_GB * surf) * GB + 4.0 * P + S**3 * mb * 8 * 1.3
-            + 3 * T**2 * 8,
+            + 3 * T**2 * 8 + (T or S) ** 3 / 8,  # the last: the alive voxels' bit set
             "macroblock_fraction": mb, "points": points}
 
 

@@ -258,6 +258,30 @@ def test_render_rays_shapes_ranges_and_gradients():
     assert grads and all(torch.isfinite(g).all() for g in grads)
 
 
+@pytest.mark.parametrize("frozen", [False, True])
+def test_density_weights_are_render_rays_numbers_exactly(frozen):
+    """The bake's occupancy pass (density only; a frozen lattice field reads only the density of its
+    tables) gives bit for bit the samples, densities and weights of the full render."""
+    import dataclasses
+
+    torch.manual_seed(3)
+    m = SubModel(dataclasses.replace(SMALL, simulate_lattice=True), occupancy_resolution=16, step=4.0 / 64)
+    with torch.no_grad():
+        for p in m.field.parameters():
+            p.normal_(0, 0.5)
+    m.occupancy.seed_points(torch.zeros(1, 3), dilate=6)
+    if frozen:
+        m.requires_grad_(False)
+    o, d = _rays(48)
+    t_min = torch.rand(48) * 0.3
+    with torch.no_grad():
+        full = m.render_rays(o, d, t_min=t_min)
+        s, sigma, w = m.density_weights(o, d, t_min=t_min)
+    assert len(s) == len(full["samples"]) > 100
+    assert torch.equal(s.positions, full["samples"].positions) and torch.equal(sigma, full["sigma"])
+    assert torch.equal(w, full["weights"])
+
+
 def test_render_rays_empty_occupancy_gives_background():
     m = SubModel(SMALL, occupancy_resolution=16, step=4.0 / 64)
     o, d = _rays(8)

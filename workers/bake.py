@@ -20,8 +20,8 @@ How (after MERF's baking; docs/design.md §8.1):
 
 * Occupancy: every pixel of the block's training views (strided down to ``occupancy_max_rays``;
   not only the pixels that train the block: what a view shows of the block is baked whichever
-  block its pixel trained) is rendered with the trained model; every sample with weight >
-  ``weight_threshold`` and alpha (with the viewer's step) > ``alpha_threshold`` marks the 8 voxels
+  block its pixel trained) is rendered with the trained model's density alone; every sample with
+  weight > ``weight_threshold`` and alpha (with the viewer's step) > ``alpha_threshold`` marks the 8 voxels
   around its contracted position alive at resolution R (T, or S without triplanes). With
   ``clip_to_owned`` only voxels touching the block's owned prism stay alive: an interior block
   keeps its cell (column), an outer block its cell and the far field outward (its owned box is
@@ -259,13 +259,11 @@ class SubModelSource:
         tm0 = torch.zeros(o.shape[0]) if t_min is None else torch.as_tensor(t_min, dtype=torch.float32)
         with torch.no_grad():
             for a in range(0, o.shape[0], chunk):
-                r = self.model.render_rays(o[a:a + chunk], d[a:a + chunk], t_min=tm0[a:a + chunk])
-                s = r["samples"]
+                s, sigma, weights = self.model.density_weights(o[a:a + chunk], d[a:a + chunk], t_min=tm0[a:a + chunk])
                 ri = s.ray_indices
                 tm = 0.5 * (s.t0 + s.t1).double()
                 xl = o[a:a + chunk][ri].double() + tm[:, None] * d[a:a + chunk][ri].double()
-                yield (s.positions.double(), r["weights"].double(), r["sigma"].double(), xl,
-                       d[a:a + chunk][ri].double())
+                yield (s.positions.double(), weights.double(), sigma.double(), xl, d[a:a + chunk][ri].double())
 
 
 class AnalyticSource:
@@ -422,23 +420,30 @@ def read_png(path: Path, channels: int) -> np.ndarray:
 # --------------------------------------------------------------------------- occupancy
 
 
-def alive_from_samples(c_train: torch.Tensor, resolution: int) -> np.ndarray:
-    """Grid indices (K, 3) (viewer axes, resolution R) of the 8 voxels around each contracted
-    training-frame point (floor and ceil of the grid coordinate, GR's splat), unique."""
+def corner_keys(c_train: torch.Tensor, resolution: int) -> np.ndarray:
+    """Linear C-order keys ``(i0 R + i1) R + i2`` (viewer axes, resolution R) of the 8 voxels
+    around each contracted training-frame point (floor and ceil of the grid coordinate, GR's splat),
+    inside the grid, with repeats."""
     if c_train.shape[0] == 0:
-        return np.zeros((0, 3), dtype=np.int64)
+        return np.zeros(0, dtype=np.int64)
     R = resolution
     v = 4.0 / R
     g = ((c_train.double() @ _MT.T) + 2.0) / v - 0.5
     lo = torch.floor(g).long()
     hi = torch.ceil(g).long()
-    keys = []  # linear C-order keys: one sort of integers instead of a sort of rows, same order
+    keys = []
     for corner in itertools.product((0, 1), repeat=3):
         idx = torch.stack([hi[:, i] if b else lo[:, i] for i, b in enumerate(corner)], dim=1)
         keep = ((idx >= 0) & (idx < R)).all(dim=1)
         idx = idx[keep]
         keys.append((idx[:, 0] * R + idx[:, 1]) * R + idx[:, 2])
-    k = torch.unique(torch.cat(keys)).numpy()
+    return torch.cat(keys).numpy()
+
+
+def alive_from_samples(c_train: torch.Tensor, resolution: int) -> np.ndarray:
+    """Grid indices (K, 3) of :func:`corner_keys`, unique, in C order."""
+    R = resolution
+    k = np.unique(corner_keys(c_train, R))
     return np.stack([k // (R * R), (k // R) % R, k % R], axis=1)
 
 
@@ -461,33 +466,40 @@ def voxel_touches_owned(ijk: np.ndarray, resolution: int, owned_local) -> np.nda
 
 
 class VoxelSet:
-    """Distinct voxels (grid indices at ``resolution``) gathered chunk by chunk as linear keys, merged
-    whenever the unmerged part outgrows the merged one: memory follows the distinct voxels (8 bytes
-    each, twice during a merge), not the samples that found them (a foggy field has many times more).
-    ``ijk()`` is in C order, as ``np.unique(..., axis=0)`` of all of them would be."""
+    """Distinct voxels at ``resolution`` R gathered chunk by chunk: one bit per voxel of the R^3
+    lattice (R^3 / 8 bytes: 16 MB at R = 512, 1 GB at 2048), so adding costs a write per key,
+    whatever the voxels already held, and memory is fixed by R, not by the samples that find the
+    voxels (a foggy field has many times more). ``ijk()`` is in C order, as ``np.unique(..., axis=0)``
+    of all of them would be. (Sorting the keys instead, as version 3 did, took a quarter of a demo
+    block's occupancy phase.)"""
+
+    SLAB = 1 << 26  # bytes scanned at a time by ijk()
 
     def __init__(self, resolution: int):
         self.R = int(resolution)
-        self.merged = np.zeros(0, dtype=np.int64)
-        self.parts: list[np.ndarray] = []
-        self.pending = 0
+        self.bits = np.zeros(-(-self.R ** 3 // 8), dtype=np.uint8)
+
+    def add_keys(self, keys: np.ndarray) -> None:
+        """Linear C-order keys ``(i0 R + i1) R + i2``, repeats allowed."""
+        keys = np.asarray(keys, dtype=np.int64)
+        byte, bit = keys >> 3, keys & 7
+        for b in range(8):
+            at = byte[bit == b]
+            if len(at):  # repeated bytes read and write the same value: no lost update
+                self.bits[at] |= np.uint8(1 << b)
 
     def add(self, ijk: np.ndarray) -> None:
         R = self.R
-        keys = (ijk[:, 0].astype(np.int64) * R + ijk[:, 1]) * R + ijk[:, 2]
-        self.parts.append(np.unique(keys))
-        self.pending += len(self.parts[-1])
-        if self.pending > max(len(self.merged), 1 << 20):
-            self._merge()
-
-    def _merge(self) -> None:
-        if self.parts:
-            self.merged = np.unique(np.concatenate([self.merged, *self.parts]))
-            self.parts, self.pending = [], 0
+        self.add_keys((ijk[:, 0].astype(np.int64) * R + ijk[:, 1]) * R + ijk[:, 2])
 
     def ijk(self) -> np.ndarray:
-        self._merge()
-        k, R = self.merged, self.R
+        R = self.R
+        keys = [np.zeros(0, dtype=np.int64)]
+        for a in range(0, len(self.bits), self.SLAB):
+            nz = np.flatnonzero(self.bits[a:a + self.SLAB])  # only the bytes that hold a voxel
+            on = np.unpackbits(self.bits[a + nz][:, None], axis=1, bitorder="little").astype(bool)
+            keys.append(((nz[:, None] + a) * 8 + np.arange(8))[on])
+        k = np.concatenate(keys)
         return np.stack([k // (R * R), (k // R) % R, k % R], axis=1)
 
 
@@ -509,7 +521,7 @@ def occupancy_samples(source, o_local: np.ndarray, d_local: np.ndarray, t0: np.n
         alive = (w > recipe.weight_threshold) & (alpha > recipe.alpha_threshold)
         info["n_samples"] += int(w.shape[0])
         info["n_alive_samples"] += int(alive.sum())
-        voxels.add(alive_from_samples(c[alive], resolution))
+        voxels.add_keys(corner_keys(c[alive], resolution))
 
     if hasattr(source, "render_samples"):
         hit = np.asarray(t1 > t0)
