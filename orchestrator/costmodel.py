@@ -142,6 +142,10 @@ COARSE_SURFACE_FACTOR = 2.0       # per level of detail: a coarse block's occupa
                                   # the alive samples of a level finer, at the same lattice (toycity L1_0_0:
                                   # 1.80M alive voxels, 30.9M samples; its children 0.71-1.03M, 7.9-12.1M)
 BAKE_WORKING_GB = 1.0             # bake's working set besides the field and the atlases, not itemized yet
+OCCUPANCY_RAY_FACTOR = 0.25       # bake's occupancy ray against a rendered ray (``ray_fwd``): density
+                                  # only, at the model's occupied samples (toycity's fresh-clone run of
+                                  # 2026-12-21, AMD EPYC, two bakes at a time: 14-19 s for 806k rays on
+                                  # level 0, 37 s on level 1; the model's 59 s before this factor)
 FLOOR_S_PER_SAMPLE = 4e-6         # the floor's straight-down render of the baked block, per sample
                                   # (2.1-7.3 us on the demo and town blocks, AMD EPYC, 2 cores shared)
                                   # (float64 field values on the lattice, the occupancy renders): the
@@ -504,7 +508,7 @@ def bake_cost(cfg, res, block: BlockLoad, width: int = 0, height: int = 0) -> di
     mb = min(1.0, MACROBLOCK_FRACTION_AT_64 * 64.0 / S * surf)
     points = S**3 * mb * ((br.data_block_size + 1) / br.data_block_size) ** 3 + 3 * T**2
     view_px = block.n_cameras * width * height if block.n_cameras else VIEW_PIXELS_PER_BLOCK_RAY * block.n_rays
-    occ_s = min(br.occupancy_max_rays, view_px) * u.ray_fwd() * surf
+    occ_s = min(br.occupancy_max_rays, view_px) * u.ray_fwd() * OCCUPANCY_RAY_FACTOR * surf
     field_s = points * u.s / 3.0
     eval_s = br.eval_max_views * 2 * width * height * br.eval_scale ** 2 * u.ray_fwd()
     floor_s = (br.floor_resolution ** 2 * (br.floor_depth + br.floor_slab) * br.step_mult * FLOOR_S_PER_SAMPLE
