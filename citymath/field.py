@@ -254,14 +254,18 @@ class MERFField(nn.Module):
             out = out + w[:, None] * flat[idx]
         return out
 
+    @classmethod
+    def _from_tables(cls, grid: torch.Tensor, planes: list, p: torch.Tensor) -> torch.Tensor:
+        """Grid plus the three planes, each interpolated from its table (any number of channels)."""
+        v = cls._interpolate(grid, p)
+        for k, table in enumerate(planes):
+            v = v + cls._interpolate(table, p[:, list(PLANE_AXES[k])])
+        return v
+
     def values(self, p_contracted: torch.Tensor) -> torch.Tensor:
         """(N, 3) -> (N, 8) summed pre-activation values (grid + three planes)."""
         if self.cfg.simulate_lattice and self._tables_usable():
-            grid, planes = self.lattice_tables()
-            v = self._interpolate(grid, p_contracted)
-            for k, table in enumerate(planes):
-                v = v + self._interpolate(table, p_contracted[:, list(PLANE_AXES[k])])
-            return v
+            return self._from_tables(*self.lattice_tables(), p_contracted)
         if self.cfg.simulate_lattice:
             v = self._grid_lattice(p_contracted)
             for k in range(len(self.plane_enc)):
@@ -282,10 +286,7 @@ class MERFField(nn.Module):
         """(N, 3) -> sigma (N,), as ``activate(values(p))[0]``; a frozen lattice field reads only the
         density channel of its tables (the same arithmetic per channel: the same numbers)."""
         if self.cfg.simulate_lattice and self._tables_usable():
-            grid, planes = self._density_tables()
-            v = self._interpolate(grid, p_contracted)
-            for k, table in enumerate(planes):
-                v = v + self._interpolate(table, p_contracted[:, list(PLANE_AXES[k])])
+            v = self._from_tables(*self._density_tables(), p_contracted)
             return torch.exp(v[:, 0].clamp(RANGE_DENSITY[0], RANGE_DENSITY[1]) - 1.0)
         return self.activate(self.values(p_contracted))[0]
 

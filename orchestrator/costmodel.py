@@ -142,14 +142,14 @@ COARSE_SURFACE_FACTOR = 2.0       # per level of detail: a coarse block's occupa
                                   # the alive samples of a level finer, at the same lattice (toycity L1_0_0:
                                   # 1.80M alive voxels, 30.9M samples; its children 0.71-1.03M, 7.9-12.1M)
 BAKE_WORKING_GB = 1.0             # bake's working set besides the field and the atlases, not itemized yet
+                                  # (float64 field values on the lattice, the occupancy renders): the
+                                  # demo's level-0 bakes peak at 1.5-1.7 GB, its coarse one at 3.0 GB
 OCCUPANCY_RAY_FACTOR = 0.25       # bake's occupancy ray against a rendered ray (``ray_fwd``): density
                                   # only, at the model's occupied samples (toycity's fresh-clone run of
                                   # 2026-12-21, AMD EPYC, two bakes at a time: 14-19 s for 806k rays on
                                   # level 0, 37 s on level 1; the model's 59 s before this factor)
 FLOOR_S_PER_SAMPLE = 4e-6         # the floor's straight-down render of the baked block, per sample
                                   # (2.1-7.3 us on the demo and town blocks, AMD EPYC, 2 cores shared)
-                                  # (float64 field values on the lattice, the occupancy renders): the
-                                  # demo's level-0 bakes peak at 1.5-1.7 GB, its coarse one at 3.0 GB
 PACKAGE_FIXED_S = 6.0             # package: manifest, schema check, copying the baked folders
 PACKAGE_S_PER_VIEW_PIXEL = 6.7e-4 # package's quality report, per pixel of a scored view: the reference
                                   # renderer of the baked assets and the trained composite, at full

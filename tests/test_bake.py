@@ -284,22 +284,26 @@ def test_occupancy_renders_start_at_the_block_interval():
     np.testing.assert_allclose(o, o_w[[0, 2]])          # the ray at y = 9 misses the prism
     np.testing.assert_allclose(t_min, [5.0, 0.0])        # from the prism's face; from the camera inside it
     assert info["n_alive_samples"] == 2 and info["n_rays"] == 3
-    point = torch.tensor([[0.5, 0.0, 0.0]], dtype=torch.float64)
-    np.testing.assert_array_equal(alive, bake.alive_from_samples(point, 64))  # the 8 voxels around it
+    # the alive sample at training (0.5, 0, 0) is viewer (-0.5, 0, 0), grid coordinate (23.5, 31.5, 31.5)
+    # at R = 64: the 8 voxels around it
+    np.testing.assert_array_equal(alive, list(itertools.product((23, 24), (31, 32), (31, 32))))
 
 
 def test_voxel_set_is_the_unique_rows_of_all_its_chunks():
-    """Gathered chunk by chunk (merging as it grows), the alive voxels are exactly, and in the same
-    order as, ``np.unique`` of every chunk at once (so the bake's assets do not change)."""
+    """Gathered chunk by chunk as bits, the alive voxels are exactly, and in the same order as,
+    ``np.unique`` of every chunk at once (so the bake's assets do not change)."""
     rng = np.random.default_rng(0)
     chunks = [rng.integers(0, 512, size=(int(rng.integers(0, 3000)), 3)) for _ in range(40)]
     chunks += [np.zeros((0, 3), dtype=np.int64), np.full((5, 3), 511)]
+    def keys(ijk, R):
+        return (ijk[:, 0].astype(np.int64) * R + ijk[:, 1]) * R + ijk[:, 2]
+
     vs = bake.VoxelSet(512)
     for c in chunks:
-        vs.add(c)
+        vs.add_keys(keys(c, 512))
     np.testing.assert_array_equal(vs.ijk(), np.unique(np.concatenate(chunks), axis=0))
     big = bake.VoxelSet(2048)  # campus's triplane resolution: keys past 2^32
-    big.add(np.array([[2047, 2047, 2047], [2047, 0, 5], [2047, 2047, 2047]]))
+    big.add_keys(keys(np.array([[2047, 2047, 2047], [2047, 0, 5], [2047, 2047, 2047]]), 2048))
     np.testing.assert_array_equal(big.ijk(), [[2047, 0, 5], [2047, 2047, 2047]])
 
 
@@ -411,6 +415,14 @@ def test_the_floor_is_baked_from_what_lies_above_it_and_round_trips(tmp_path):
     f2 = json.loads((tmp_path / "g" / "block.json").read_text())["floor"]
     assert f2["rect"] == [pytest.approx(-1.0 - 32 * voxel), 1.0, -1.0, 1.0]
     assert (f2["width"], f2["height"]) == (32, 16) and m2["floor_texels"] == 32 * 16  # 32 along the longer side
+    # a floor described but not there, or not of its size: one-line errors
+    (tmp_path / "f" / "floor_features.png").unlink()
+    with pytest.raises(BadInput, match=r"floor_features.png: cannot read PNG"):
+        bake.load_baked_block(tmp_path / "f")
+    with pytest.raises(BadInput, match=r"floor textures are not 32x31"):
+        bake.load_floor(tmp_path / "g", {**f2, "height": 31})
+    with pytest.raises(BadInput, match=r"floor's description has no 'rect'"):
+        bake.load_floor(tmp_path / "g", {"z": 0.0, "width": 32, "height": 16})
     # without the recipe's floor, none
     bake.bake_block(src, tmp_path / "h", bake.Recipe(eval_max_views=0, floor=False), o_world=o, d_world=d,
                     owned=cell, floor_at=(cell, 0.0))

@@ -251,9 +251,10 @@ class SubModelSource:
 
     def render_samples(self, o_local: np.ndarray, d_local: np.ndarray, t_min: np.ndarray | None = None,
                        chunk: int = 4096):
-        """Render rays with the model's own sampler from local distance ``t_min`` on (None: 0); yields
-        per chunk of rays (contracted points (K, 3), weights (K,), sigma (K,), local points (K, 3),
-        ray directions (K, 3)), so that a caller keeps only what it needs (memory: one chunk)."""
+        """Render rays' density with the model's own sampler from local distance ``t_min`` on (None:
+        0; ``SubModel.density_weights``: no colour, no MLP); yields per chunk of rays (contracted
+        points (K, 3), weights (K,), sigma (K,), local points (K, 3), ray directions (K, 3)), so that a
+        caller keeps only what it needs (memory: one chunk)."""
         o = torch.as_tensor(o_local, dtype=torch.float32)
         d = torch.as_tensor(d_local, dtype=torch.float32)
         tm0 = torch.zeros(o.shape[0]) if t_min is None else torch.as_tensor(t_min, dtype=torch.float32)
@@ -440,13 +441,6 @@ def corner_keys(c_train: torch.Tensor, resolution: int) -> np.ndarray:
     return torch.cat(keys).numpy()
 
 
-def alive_from_samples(c_train: torch.Tensor, resolution: int) -> np.ndarray:
-    """Grid indices (K, 3) of :func:`corner_keys`, unique, in C order."""
-    R = resolution
-    k = np.unique(corner_keys(c_train, R))
-    return np.stack([k // (R * R), (k // R) % R, k % R], axis=1)
-
-
 def voxel_touches_owned(ijk: np.ndarray, resolution: int, owned_local) -> np.ndarray:
     """Whether each voxel (viewer-axes grid index) has its centre or a corner whose uncontracted
     (x, y) lies in the owned box (local units, None/inf = unbounded; closed)."""
@@ -480,17 +474,13 @@ class VoxelSet:
         self.bits = np.zeros(-(-self.R ** 3 // 8), dtype=np.uint8)
 
     def add_keys(self, keys: np.ndarray) -> None:
-        """Linear C-order keys ``(i0 R + i1) R + i2``, repeats allowed."""
+        """Linear C-order keys ``(i0 R + i1) R + i2`` (:func:`corner_keys`), repeats allowed."""
         keys = np.asarray(keys, dtype=np.int64)
         byte, bit = keys >> 3, keys & 7
         for b in range(8):
             at = byte[bit == b]
             if len(at):  # repeated bytes read and write the same value: no lost update
                 self.bits[at] |= np.uint8(1 << b)
-
-    def add(self, ijk: np.ndarray) -> None:
-        R = self.R
-        self.add_keys((ijk[:, 0].astype(np.int64) * R + ijk[:, 1]) * R + ijk[:, 2])
 
     def ijk(self) -> np.ndarray:
         R = self.R
@@ -506,7 +496,7 @@ class VoxelSet:
 def occupancy_samples(source, o_local: np.ndarray, d_local: np.ndarray, t0: np.ndarray, t1: np.ndarray,
                       step: float, recipe: Recipe, settings: br.RenderSettings,
                       resolution: int) -> tuple[np.ndarray, dict]:
-    """The alive voxels (K, 3) at ``resolution`` (:func:`alive_from_samples` of every sample with
+    """The alive voxels (K, 3) at ``resolution`` (:func:`corner_keys` of every sample with
     weight > threshold and alpha > threshold, viewer step), gathered per chunk of samples
     (:class:`VoxelSet`), and the sample counts.
 
@@ -881,8 +871,8 @@ def bake_floor(block: br.BakedBlock, cell, owned, ground_z: float, recipe: Recip
     floor and the share of its texels whose slab is more open than opaque (alpha < 0.5)."""
     voxel = block.voxel_size_to_use / block.scale  # world size of a finest-grid voxel in the unit cube
     grow = recipe.floor_margin * voxel
-    x0, x1, y0, y1 = (float(c) - grow * (o is None or not math.isfinite(o)) * (1 if i % 2 == 0 else -1)
-                      for i, (c, o) in enumerate(zip(cell, owned)))
+    open_side = [o is None or not math.isfinite(o) for o in owned]  # xmin, xmax, ymin, ymax
+    x0, x1, y0, y1 = (float(c) + (grow if i % 2 else -grow) * open_side[i] for i, c in enumerate(cell))
     z_floor = float(ground_z) - recipe.floor_depth * voxel
     z_top = float(ground_z) + recipe.floor_slab * voxel
     n = recipe.floor_resolution
@@ -913,6 +903,9 @@ def load_floor(folder: Path | str, floor_meta: dict | None) -> br.Floor | None:
     if not floor_meta:
         return None
     folder = Path(folder)
+    missing = [k for k in ("z", "rect", "width", "height") if k not in floor_meta]
+    if missing:
+        raise BadInput(f"{folder}: the floor's description has no {missing[0]!r}")
     rgb = read_png(folder / "floor_rgb.png", 4)
     feat = read_png(folder / "floor_features.png", 4)
     if rgb.shape[:2] != (floor_meta["height"], floor_meta["width"]) or feat.shape[:2] != rgb.shape[:2]:
