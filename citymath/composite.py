@@ -19,8 +19,9 @@ For every block k of the cut (:func:`block_samples`):
    ``tau = sigma_local * delta_local`` is frame-invariant, so the blocks' different scales need no
    conversion.
 
-Then (:func:`composite`) the owned samples of all blocks are packed ray by ray in world t order and
-rendered with ``citymath.volrend.render_blocks`` (per-block composites C^k, alpha^k, tau^k), blended
+Then (:func:`composite`) each block's owned samples are rendered alone with
+``citymath.volrend.render_blocks`` (:func:`render_each`: per-block composites C^k, alpha^k, tau^k and
+the t of the block's first sample per ray, a :class:`BlockRenders`), and :func:`blend` blends them
 front to back with ``blend_blocks`` in the **exact per-ray crossing order**: blocks sorted by the
 world t of their first owned sample on that ray (owned samples of a convex prism are consecutive
 along a ray, so this is the order in which the ray crosses them; blocks without samples contribute
@@ -35,6 +36,10 @@ view dependence: Lambertian), or ``"mixture"`` (before refinement, when every bl
 own tiny MLP: the residual is the blend-weight average of the blocks' MLPs all applied to the same
 blended inputs, ``sum_k w_k MLP_k(rgb_d, F, dir) / sum_k w_k`` with w_k = T^k alpha^k, uniform
 where a ray hits nothing).
+
+The split is what lets a cut's blocks live in several processes: each renders its own blocks,
+the (R, K_own) renders are exchanged, and every process blends the whole cut (``workers.refine``'s
+group refinement, docs/design.md §7.3).
 
 :func:`seam_mask` marks rays that cross a block boundary inside the occupied z range (their
 segment, t >= near, meets the prisms ``owned box x [z_lo, z_hi]`` of two or more blocks).
@@ -53,7 +58,8 @@ from citymath.geometry import ray_aabb
 from citymath.sampling import sample_rays
 from citymath.volrend import blend_blocks, render_blocks, weights_from_density
 
-__all__ = ["Placed", "world_to_local", "box_bounds", "owns", "block_samples", "composite", "crossing_order_from_samples",
+__all__ = ["Placed", "world_to_local", "box_bounds", "owns", "block_samples", "BlockRenders", "render_each",
+           "mixture_residual", "blend", "composite", "first_sample_t", "crossing_order", "crossing_order_from_samples",
            "geometric_order", "seam_mask", "inside_mask"]
 
 
@@ -178,16 +184,28 @@ def block_samples(pb: Placed, o: torch.Tensor, d: torch.Tensor, t_min: torch.Ten
             "feat": feat, "v": v, "pos": smp.positions, "n_candidates": smp.n_candidates}
 
 
-def crossing_order_from_samples(ray: torch.Tensor, block: torch.Tensor, t: torch.Tensor, n_rays: int,
-                                n_blocks: int) -> torch.Tensor:
-    """(n_rays, n_blocks) long: per ray the blocks sorted by the t of their first sample; blocks with
-    no sample on the ray are padding (-1) at the end."""
+def first_sample_t(ray: torch.Tensor, block: torch.Tensor, t: torch.Tensor, n_rays: int,
+                   n_blocks: int) -> torch.Tensor:
+    """(n_rays, n_blocks) float64: per ray and block the world t of the block's first sample on the
+    ray, +inf where it has none."""
     first = torch.full((n_rays * n_blocks,), math.inf, dtype=torch.float64, device=ray.device)
     if ray.numel():
         first.scatter_reduce_(0, ray * n_blocks + block, t.double(), reduce="amin", include_self=True)
-    first = first.view(n_rays, n_blocks)
-    srt, order = torch.sort(first, dim=1, stable=True)
+    return first.view(n_rays, n_blocks)
+
+
+def crossing_order(first_t: torch.Tensor) -> torch.Tensor:
+    """(n_rays, n_blocks) long from :func:`first_sample_t`: per ray the blocks sorted by the t of
+    their first sample (ties by block index); blocks with no sample on the ray are padding (-1) at
+    the end. First t [[2.0, inf, 1.0]] -> [[2, 0, -1]]."""
+    srt, order = torch.sort(first_t, dim=1, stable=True)
     return torch.where(torch.isfinite(srt), order, torch.full_like(order, -1))
+
+
+def crossing_order_from_samples(ray: torch.Tensor, block: torch.Tensor, t: torch.Tensor, n_rays: int,
+                                n_blocks: int) -> torch.Tensor:
+    """:func:`crossing_order` of packed samples (``ray``, ``block``, ``t`` per sample)."""
+    return crossing_order(first_sample_t(ray, block, t, n_rays, n_blocks))
 
 
 def geometric_order(o: torch.Tensor, d: torch.Tensor, t_min: torch.Tensor, boxes: Sequence) -> torch.Tensor:
@@ -248,11 +266,127 @@ def inside_mask(o: torch.Tensor, d: torch.Tensor, t_min: torch.Tensor, box: Sequ
     return (tb > ta) & (tx0 <= ta) & (tx1 >= tb)
 
 
+@dataclass
+class BlockRenders:
+    """Every block of a cut rendered alone on the same R rays, blocks in cut order (axis 1).
+
+    ``colours`` (R, K, 8): C^k of (diffuse rgb, 4 features, world t) (``render_blocks``),
+    ``alphas`` / ``tau`` (R, K): alpha^k and optical depth tau^k, ``first_t`` (R, K) float64: world t
+    of the block's first owned sample (+inf: none), which orders the blend; ``n_samples``;
+    ``parts``: :func:`block_samples`' dicts when kept. Several of these over disjoint block sets of
+    one cut (workers that own different blocks) concatenate along axis 1 into the whole cut's: the
+    blend (:func:`blend`) needs nothing else."""
+
+    colours: torch.Tensor
+    alphas: torch.Tensor
+    tau: torch.Tensor
+    first_t: torch.Tensor
+    n_samples: int = 0
+    parts: list | None = None
+
+
+def render_each(blocks: Sequence[Placed], o: torch.Tensor, d: torch.Tensor, t_min: torch.Tensor,
+                jitter: torch.Tensor | None = None, early_stop: float = 1e-4, grad: bool = False,
+                keep_parts: bool = False) -> BlockRenders:
+    """Each block's owned samples (:func:`block_samples`) composited alone (``render_blocks``):
+    the per-block half of :func:`composite`. ``o``, ``d`` float64 (d unit), ``t_min`` (R,)."""
+    n = o.shape[0]
+    cols, alphas, taus, firsts, parts = [], [], [], [], []
+    n_samples = 0
+    for pb in blocks:
+        p = block_samples(pb, o, d, t_min, jitter, early_stop, grad)
+        vals = torch.cat([p["rgb"], p["feat"], p["t"].float()[:, None]], dim=1)
+        zero = torch.zeros_like(p["ray"])
+        c, a, tau = render_blocks(p["sigma"], p["delta"], vals, p["ray"], zero, n, 1, return_optical_depth=True)
+        cols.append(c)
+        alphas.append(a)
+        taus.append(tau)
+        firsts.append(first_sample_t(p["ray"], zero, p["t"], n, 1))
+        n_samples += int(p["ray"].numel())
+        if keep_parts:
+            parts.append(p)
+    dev = o.device
+    if not blocks:
+        return BlockRenders(torch.zeros(n, 0, 8, device=dev), torch.zeros(n, 0, device=dev),
+                            torch.zeros(n, 0, device=dev), torch.zeros(n, 0, dtype=torch.float64, device=dev),
+                            0, [] if keep_parts else None)
+    return BlockRenders(torch.cat(cols, 1), torch.cat(alphas, 1), torch.cat(taus, 1), torch.cat(firsts, 1),
+                        n_samples, parts if keep_parts else None)
+
+
+def mixture_residual(models: Sequence, positions: Sequence[int] | None = None, reduce: Any = None) -> Any:
+    """The ``mixture`` view dependence of :func:`blend` for blocks whose submodels are ``models``
+    (cut order): ``(rgb_d, F, dir, w) -> sum_k w_k MLP_k(rgb_d, F, dir)`` over the blocks that have a
+    deferred MLP, ``w`` the blend weights renormalized over them (uniform where they sum to ~0);
+    None when no block has one (Lambertian).
+
+    A share of a cut whose every block has a deferred MLP (one worker's, ``workers.group``):
+    ``models`` sit at cut positions ``positions``, the weights are renormalized over the whole cut,
+    and ``reduce`` sums the shares of all workers (in place)."""
+    if positions is None:
+        have = [k for k, m in enumerate(models) if getattr(m, "deferred", None) is not None]
+        if not have:
+            return None
+        columns = [(j, models[k]) for j, k in enumerate(have)]  # (column of weight[:, have], model)
+    else:
+        have = None
+        columns = list(zip(positions, models))
+
+    def residual(rgb_d, feats, dirs, weight):
+        w = weight if have is None else weight[:, have]
+        tot = w.sum(1, keepdim=True)
+        w = torch.where(tot > 1e-6, w / tot.clamp(min=1e-6), torch.full_like(w, 1.0 / w.shape[1]))
+        res = torch.zeros_like(rgb_d)
+        for c, m in columns:
+            res = res + w[:, c:c + 1] * m.deferred(rgb_d, feats, dirs)
+        return res if reduce is None else reduce(res)
+
+    return residual
+
+
+def blend(br: BlockRenders, d: torch.Tensor, background: torch.Tensor, mlp: Any = None,
+          mixture: Any = None) -> dict:
+    """The cut's composite from its blocks' renders: blocks blended front to back in each ray's
+    crossing order (``blend_blocks`` on the optical depths), then the view dependence once.
+
+    ``d`` (R, 3) unit directions, ``background`` float32 scalar, (3,) or (R, 3). ``mlp``: a module
+    (``rgb = rgb_d + mlp(rgb_d, F, dir)``), None (``rgb = rgb_d``) or ``"mixture"``, which calls
+    ``mixture(rgb_d, F, dir, blend_weights)`` (:func:`mixture_residual`; None: no residual).
+    Returns :func:`composite`'s dict (without ``parts``)."""
+    order = crossing_order(br.first_t)
+    blended, alpha = blend_blocks(br.colours, br.alphas, order, optical_depth=br.tau)
+    # blend weights T^k alpha^k per block (for the MLP mixture and diagnostics)
+    valid = order >= 0
+    idx = order.clamp(min=0)
+    tau = torch.where(valid, torch.gather(br.tau, 1, idx), torch.zeros_like(br.tau))
+    excl = torch.cat([torch.zeros_like(tau[:, :1]), torch.cumsum(tau[:, :-1], dim=1)], dim=1)
+    w_ord = torch.exp(-excl) * torch.where(valid, torch.gather(br.alphas, 1, idx), torch.zeros_like(tau))
+    weight = torch.zeros_like(br.alphas).scatter_add(1, idx, torch.where(valid, w_ord, torch.zeros_like(w_ord)))
+    c_d = blended[:, 0:3]
+    feats = blended[:, 3:7]
+    depth = blended[:, 7] / alpha.clamp(min=1e-6)
+    bgx = background.expand(3) if background.dim() == 0 else background
+    rgb_d = c_d + (1.0 - alpha)[:, None] * bgx
+    dirs = d.float()
+    if mlp is None:
+        rgb = rgb_d
+    elif isinstance(mlp, str):
+        if mlp != "mixture":
+            raise ValueError(f"mlp: expected a module, None or 'mixture', got {mlp!r}")
+        rgb = rgb_d if mixture is None else rgb_d + mixture(rgb_d, feats, dirs, weight)
+    else:
+        rgb = rgb_d + mlp(rgb_d, feats, dirs)
+    return {"rgb": rgb, "rgb_diffuse": rgb_d, "diffuse": c_d, "features": feats, "opacity": alpha,
+            "depth": depth, "block_alpha": br.alphas, "block_weight": weight, "order": order,
+            "n_samples": br.n_samples}
+
+
 def composite(blocks: Sequence[Placed], o: torch.Tensor, d: torch.Tensor, t_min: torch.Tensor | float = 0.0,
               background: torch.Tensor | float = 1.0, mlp: Any = "mixture", jitter: torch.Tensor | None = None,
               early_stop: float = 1e-4, grad: bool = False, chunk: int | None = None,
-              keep_parts: bool = False) -> dict:
-    """Render world rays through the cut ``blocks`` (see the module doc).
+              keep_parts: bool = False, render: Any = None) -> dict:
+    """Render world rays through the cut ``blocks`` (see the module doc): :func:`blend` of
+    :func:`render_each`.
 
     ``o``, ``d`` (R, 3) (float64 recommended; d is normalized here), ``t_min`` scalar or (R,) world
     near bound, ``background`` scalar, (3,) or (R, 3). Returns ``rgb`` (R, 3) final colour,
@@ -260,7 +394,9 @@ def composite(blocks: Sequence[Placed], o: torch.Tensor, d: torch.Tensor, t_min:
     background), ``features`` (R, 4), ``opacity`` (R,), ``depth`` (R,) expected world distance,
     ``block_alpha`` (R, K), ``block_weight`` (R, K) (T^k alpha^k, the blend weights), ``order`` (R, K),
     ``n_samples``; with ``keep_parts`` also ``parts`` (per block, :func:`block_samples`' dicts).
-    ``chunk``: render in chunks without autograd (evaluation)."""
+    ``chunk``: render in chunks without autograd (evaluation). ``render``: a stand-in for
+    :func:`render_each` and the mixture, ``(o, d, t_min, jitter, early_stop, grad) -> (BlockRenders,
+    mixture)`` (a cut whose blocks live in several processes); ``blocks`` is then unused."""
     dev = o.device
     o = o.double()
     d = d.double()
@@ -272,65 +408,20 @@ def composite(blocks: Sequence[Placed], o: torch.Tensor, d: torch.Tensor, t_min:
     if chunk is not None:
         outs = []
         with torch.no_grad():
-            for a in range(0, n, chunk):
+            for a in range(0, max(n, 1), chunk):
                 b = slice(a, a + chunk)
                 bgc = bg[b] if bg.dim() == 2 else bg
                 outs.append(composite(blocks, o[b], d[b], tm[b], bgc, mlp, None if jitter is None else jitter[b],
-                                      early_stop, False, None, False))
+                                      early_stop, False, None, False, render))
         res = {k: torch.cat([p[k] for p in outs]) for k in outs[0] if k != "n_samples"}
         res["n_samples"] = sum(p["n_samples"] for p in outs)
         return res
-    k_n = len(blocks)
-    parts = [block_samples(pb, o, d, tm, jitter, early_stop, grad) for pb in blocks]
-    ray = torch.cat([p["ray"] for p in parts])
-    bid = torch.cat([torch.full_like(p["ray"], k) for k, p in enumerate(parts)])
-    t = torch.cat([p["t"] for p in parts])
-    sigma = torch.cat([p["sigma"] for p in parts])
-    delta = torch.cat([p["delta"] for p in parts])
-    vals = torch.cat([torch.cat([p["rgb"], p["feat"]], dim=1) for p in parts])
-    # pack ray by ray, front to back
-    i1 = torch.sort(t, stable=True).indices
-    i2 = torch.sort(ray[i1], stable=True).indices
-    perm = i1[i2]
-    ray, bid, t, sigma, delta, vals = ray[perm], bid[perm], t[perm], sigma[perm], delta[perm], vals[perm]
-    vals = torch.cat([vals, t.float()[:, None]], dim=1)
-    cols, alphas, depth_k = render_blocks(sigma, delta, vals, ray, bid, n, k_n, return_optical_depth=True)
-    order = crossing_order_from_samples(ray, bid, t, n, k_n)
-    blended, alpha = blend_blocks(cols, alphas, order, optical_depth=depth_k)
-    # blend weights T^k alpha^k per block (for the MLP mixture and diagnostics)
-    valid = order >= 0
-    idx = order.clamp(min=0)
-    tau = torch.where(valid, torch.gather(depth_k, 1, idx), torch.zeros_like(depth_k))
-    excl = torch.cat([torch.zeros_like(tau[:, :1]), torch.cumsum(tau[:, :-1], dim=1)], dim=1)
-    w_ord = torch.exp(-excl) * torch.where(valid, torch.gather(alphas, 1, idx), torch.zeros_like(tau))
-    weight = torch.zeros_like(alphas).scatter_add(1, idx, torch.where(valid, w_ord, torch.zeros_like(w_ord)))
-    c_d = blended[:, 0:3]
-    feats = blended[:, 3:7]
-    depth = blended[:, 7] / alpha.clamp(min=1e-6)
-    bgx = bg.expand(3) if bg.dim() == 0 else bg
-    rgb_d = c_d + (1.0 - alpha)[:, None] * bgx
-    dirs = d.float()
-    if mlp is None:
-        rgb = rgb_d
-    elif isinstance(mlp, str):
-        if mlp != "mixture":
-            raise ValueError(f"mlp: expected a module, None or 'mixture', got {mlp!r}")
-        have = [k for k, pb in enumerate(blocks) if getattr(pb.model, "deferred", None) is not None]
-        if not have:
-            rgb = rgb_d
-        else:
-            w = weight[:, have]
-            tot = w.sum(1, keepdim=True)
-            w = torch.where(tot > 1e-6, w / tot.clamp(min=1e-6), torch.full_like(w, 1.0 / len(have)))
-            res = 0.0
-            for j, k in enumerate(have):
-                res = res + w[:, j:j + 1] * blocks[k].model.deferred(rgb_d, feats, dirs)
-            rgb = rgb_d + res
+    if render is None:
+        br = render_each(blocks, o, d, tm, jitter, early_stop, grad, keep_parts)
+        mixture = mixture_residual([pb.model for pb in blocks]) if mlp == "mixture" else None
     else:
-        rgb = rgb_d + mlp(rgb_d, feats, dirs)
-    out = {"rgb": rgb, "rgb_diffuse": rgb_d, "diffuse": c_d, "features": feats, "opacity": alpha,
-           "depth": depth, "block_alpha": alphas, "block_weight": weight, "order": order,
-           "n_samples": int(ray.numel())}
+        br, mixture = render(o, d, tm, jitter, early_stop, grad)
+    out = blend(br, d, bg, mlp, mixture)
     if keep_parts:
-        out["parts"] = parts
+        out["parts"] = br.parts
     return out

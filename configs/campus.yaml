@@ -62,8 +62,10 @@ lod:
   ckpt_every: 1000
 refine:
   # joint refinement with one shared deferred MLP. (City-on-Web's global MLP of 4-6 layers of 128 is not
-  # a recipe field yet: the shared MLP has the per-block MLP's architecture.) `plan` warns that all
-  # submodels' training state on one device exceeds an 80 GB GPU at this scale.
+  # a recipe field yet: the shared MLP has the per-block MLP's architecture.) All 33 submodels' training
+  # state (283 GB) fits no GPU: 5 workers (Ray Train, a gang of 5 x resources.refine) hold at most 7
+  # blocks each, the fewest whose share fits an 80 GB GPU (`plan` says so when another count is set).
+  workers: 5
   mlp_steps: 2000
   mlp_pool: 262144
   mlp_batch: 16384

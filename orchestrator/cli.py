@@ -10,6 +10,7 @@ import argparse
 import dataclasses
 import errno
 import json
+import math
 import os
 import sys
 import time
@@ -161,6 +162,10 @@ def predicted_line(cfg, base, store, runs: dict, cluster: dict) -> str:
     else:
         slots, unit = int(cluster.get("CPU", 1) // max(cfg.resources.train_block.num_cpus, 1)), "worker slots"
     seconds, _ = costmodel.remaining(pred, cached, slots)
+    if math.isinf(seconds):  # an autoscaler may still add them: said, not refused
+        gang = max((t for t in pred.tasks if t.gang and t.name not in cached), key=lambda t: t.gpus)
+        return (f"predicted: waits for {gang.gpus:g} {unit} at once ({gang.name} runs on a group of workers), "
+                f"the cluster has {max(slots, 1)}")
     return (f"predicted: {_duration(seconds)} on {max(slots, 1)} {unit} (cost model, blocks from {source}; "
             f"{len(cached)} nodes found in the store)")
 

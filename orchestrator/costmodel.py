@@ -120,6 +120,8 @@ EVAL_VIEW_BYTES_PER_PIXEL = 280.0  # lod_distill's and refine's held-out views i
                              # lod_distill's 6 views at 640x480 over 160x120, +0.2 GB for refine's 2
 MLP_RAY_S = 3.2e-6           # refine's phase 1, per ray of a step: the shared MLP alone on cached blends
                              # (toycity: 1000 steps of 4096 in 13 s)
+GROUP_START_S = 20.0         # a refine group's start: Ray Train's controller, worker actors, gloo/NCCL
+                             # process group (toycity, 2 CPU workers: to be measured in bench_refine_group)
 DECODE_PIXELS_PER_S = 30e6   # decode, validate and hash per core (ingest at 640x480: 16.6 MP in 0.7 s)
 INGEST_S_PER_IMAGE = 0.003   # ingest's fixed cost per image (toycity's 54 at 160x120: 0.2 s)
 IMAGE_BYTES_PER_PIXEL = 1.5  # compressed photo bytes per pixel (8-bit RGB at ~2:1)
@@ -345,6 +347,7 @@ class Task:
     host_gb: float = 0.0
     gpu_gb: float = 0.0
     note: str = ""
+    gang: bool = False  # its GPUs are the workers of one group: all at once, never fewer
 
 
 @dataclass
@@ -460,39 +463,61 @@ def distill_cost(cfg, res, block: BlockLoad, n_children: int, n_eval_views: int 
 
 
 def refine_cost(cfg, res, blocks: list[BlockLoad], train_pixels: float, n_levels: int, n_eval_views: int = 1,
-                width: int = 0, height: int = 0) -> dict[str, float]:
-    """The joint refinement (workers/refine.py): every submodel and its Adam state on one device,
-    the union of the level-0 training pixels on the host (workers.rays.PixelRays: 7 bytes each);
-    evaluated before, after phase 1, every ``eval_every`` and at the end on ``n_eval_views``
-    whole held-out images of ``width`` x ``height`` (each coarse level's cut and the fine one also
-    at that level's viewing scale)."""
+                width: int = 0, height: int = 0, workers: int | None = None) -> dict[str, float]:
+    """The joint refinement (workers/refine.py) on ``workers`` workers (default ``refine.workers``),
+    per worker: its share of the submodels and their Adam state on its device (the blocks split
+    evenly: a grid's blocks have one recipe), the union of the level-0 training pixels on every
+    worker's host (workers.rays.PixelRays: 7 bytes each; every worker draws the same batches); its
+    blocks' share of the rendering, while the blend, the shared MLP and the loss run on every worker
+    (a few floats per ray and block: negligible beside the fields); evaluated before, after phase 1,
+    every ``eval_every`` and at the end on ``n_eval_views`` whole held-out images of ``width`` x
+    ``height`` (each coarse level's cut and the fine one also at that level's viewing scale).
+    A group of more than one worker pays ``GROUP_START_S`` to start (Ray Train's worker group and
+    its process group)."""
     r, rr = cfg.train, cfg.refine
+    n = max(1, int(rr.workers if workers is None else workers))
     lat = dataclasses.replace(r, simulate_lattice=rr.simulate_lattice)  # what phase 2 evaluates
     u = _Unit(r, res)
     P = n_parameters(r)
     m = ray_multiplicity(sum(1 for b in blocks if b.level == 0))
-    phase1 = rr.mlp_pool * n_levels * m * u.ray_fwd() + rr.mlp_steps * rr.mlp_batch * MLP_RAY_S
-    phase2 = rr.steps * rr.rays_per_batch * m * u.ray_fb() * (REFINE_LATTICE_FACTOR if rr.simulate_lattice else 1.0)
+    own = math.ceil(len(blocks) / n)  # the most blocks one worker holds
+    share = min(1.0, own / max(1, len(blocks)))
+    # everything after the first evaluation renders the fields on their bake lattice
+    lattice = REFINE_LATTICE_FACTOR if rr.simulate_lattice else 1.0
+    phase1 = rr.mlp_pool * n_levels * m * u.ray_fwd() * lattice * share + rr.mlp_steps * rr.mlp_batch * MLP_RAY_S
+    phase2 = rr.steps * rr.rays_per_batch * m * u.ray_fb() * lattice * share
     views = min(n_eval_views, rr.eval_max_views) if rr.eval_max_views else n_eval_views
     n_evals = 3 + ((rr.steps - 1) // rr.eval_every if rr.eval_every else 0)
-    eval_s = n_evals * views * width * height * rr.eval_scale ** 2 * (1.0 + 2 * (n_levels - 1) * LOD_VIEW_AREA) \
-        * u.ray_fwd()
-    state = 16.0 * P * len(blocks)
-    act = rr.rays_per_batch * m * u.kept * activation_bytes_per_sample(lat) * ALLOCATOR_FACTOR
+    eval_s = (1 + (n_evals - 1) * lattice) * views * width * height * rr.eval_scale ** 2 \
+        * (1.0 + 2 * (n_levels - 1) * LOD_VIEW_AREA) * u.ray_fwd() * share
+    state = 16.0 * P * own
+    act = rr.rays_per_batch * m * u.kept * activation_bytes_per_sample(lat) * ALLOCATOR_FACTOR * share
     n_ckpt = rr.steps // rr.ckpt_every if rr.ckpt_every else 0
-    ckpt_s = n_ckpt * 12.0 * P * len(blocks) / STORE_BYTES_PER_S
-    setup_s = train_pixels / SETUP_RAYS_PER_S + len(blocks) * 4.0 * P / STORE_BYTES_PER_S
+    ckpt_s = n_ckpt * 12.0 * P * own / STORE_BYTES_PER_S
+    setup_s = train_pixels / SETUP_RAYS_PER_S + own * 4.0 * P / STORE_BYTES_PER_S + (GROUP_START_S if n > 1 else 0.0)
     rays_host = _held(train_pixels, rr)
     # a checkpoint or a resume holds one shard (about CKPT_SHARD_BYTES, plus at most one block's
     # worth of parameters with their moments), never every block's state
-    ckpt_host = min(12.0 * P * len(blocks), CKPT_SHARD_BYTES + 12.0 * P)
+    ckpt_host = min(12.0 * P * own, CKPT_SHARD_BYTES + 12.0 * P)
     views_host = views * width * height * rr.eval_scale ** 2 * (1.0 + (n_levels - 1) * LOD_VIEW_AREA) \
         * EVAL_VIEW_BYTES_PER_PIXEL
     return {"seconds": phase1 + phase2 + eval_s + ckpt_s + setup_s,
             "device_bytes": _dev(state + act, u.gpu) if u.gpu else 0.0, "eval_s": eval_s,
             "host_bytes": _gathering(train_pixels, rr) + ckpt_host + views_host + HOST_RUNTIME_GB * GB
             + (0 if u.gpu else state + act),
-            "state": state, "rays_host": rays_host, "blocks_per_ray": m}
+            "state": state, "rays_host": rays_host, "blocks_per_ray": m, "workers": n, "blocks_per_worker": own}
+
+
+def refine_workers_needed(cfg, res, blocks: list[BlockLoad], train_pixels: float, n_levels: int,
+                          gpu_gb: float = GPU_MEMORY_GB) -> int | None:
+    """The fewest refine workers whose per-worker device memory fits one ``gpu_gb`` GPU (None: not
+    even one block per worker fits; on CPU: 1)."""
+    if res.num_gpus <= 0:
+        return 1
+    for n in range(1, len(blocks) + 1):
+        if refine_cost(cfg, res, blocks, train_pixels, n_levels, workers=n)["device_bytes"] <= gpu_gb * GB:
+            return n
+    return None
 
 
 def bake_cost(cfg, res, block: BlockLoad, width: int = 0, height: int = 0) -> dict[str, float]:
@@ -614,7 +639,9 @@ def _task(wl: _Workload, node) -> Task:
     secs, host, dev = _STAGE_COSTS.get(st, _unmodelled_cost)(wl, node)
     # on a CPU cluster, every model stage takes one worker slot (resources.train_block's CPUs)
     slots = rs.num_gpus if rs.num_gpus > 0 else (1.0 if wl.device == "cpu" and st not in CPU_STAGES else 0.0)
-    return Task(node.name, st, secs, slots, deps, host / GB, dev / GB)
+    # a group stage holds all its workers' slots at once (a gang)
+    workers = max(1, int(getattr(node.recipe, "workers", 1)))
+    return Task(node.name, st, secs, slots * workers, deps, host / GB, dev / GB, gang=workers > 1 and slots > 0)
 
 
 # Each stage's cost of one node: (seconds, host bytes, device bytes). The stage's note goes into
@@ -676,9 +703,16 @@ def _lod_distill_cost(wl: _Workload, node) -> tuple[float, float, float]:
 
 def _refine_cost(wl: _Workload, node) -> tuple[float, float, float]:
     c = refine_cost(wl.cfg, node.resources, wl.blocks, wl.train_px, wl.n_levels, wl.n_eval_views, wl.w, wl.h)
-    wl.notes_by_stage[node.stage] = (f"all {len(wl.blocks)} submodels on one device ({c['state'] / GB:.0f} GB "
-                                     f"of state), {c['rays_host'] / GB:.0f} GB of rays on the host; "
-                                     f"{c['blocks_per_ray']:.1f} blocks per ray")
+    n = c["workers"]
+    where = (f"all {len(wl.blocks)} submodels on one device" if n == 1 else
+             f"{n} workers (a gang of {n} x resources.refine; memory and time per worker), at most "
+             f"{c['blocks_per_worker']} of the {len(wl.blocks)} submodels each")
+    note = (f"{where} ({c['state'] / GB:.0f} GB of state), {c['rays_host'] / GB:.0f} GB of rays on each host; "
+            f"{c['blocks_per_ray']:.1f} blocks per ray")
+    fit = refine_workers_needed(wl.cfg, node.resources, wl.blocks, wl.train_px, wl.n_levels)
+    if node.resources.num_gpus > 0 and fit is not None and fit != n:
+        note += f"; refine.workers {fit} is the fewest whose share fits one {GPU_MEMORY_GB:.0f} GB GPU"
+    wl.notes_by_stage[node.stage] = note
     return c["seconds"], c["host_bytes"], c["device_bytes"]
 
 
@@ -738,8 +772,8 @@ def _stage_costs(tasks: list[Task], res, notes_by_stage: dict[str, Any]) -> tupl
             warnings.append(f"{st}: predicted {s.host_gb:.0f} GB of host memory per task exceeds "
                             f"resources.{st}.memory_gb {rs.memory_gb:g}")
         if rs.num_gpus > 1:
-            warnings.append(f"{st}: resources.{st}.num_gpus {rs.num_gpus:g}, but the stage is one "
-                            "process on one device: the others idle")
+            warnings.append(f"{st}: resources.{st}.num_gpus {rs.num_gpus:g}, but a task (or a worker of "
+                            "a group) is one process on one device: the others idle")
     return stages, warnings
 
 
@@ -769,7 +803,8 @@ def makespan(tasks: Iterable[Task], n_gpus: int, *, trace: list | None = None) -
     """List-schedule ``tasks`` (a DAG) onto ``n_gpus`` identical GPUs; returns the makespan (s).
 
     A task holds ``ceil(gpus)`` GPUs (at most ``n_gpus``) for ``seconds``; ``gpus == 0`` tasks run on
-    CPUs, which are never short. Whenever GPUs are free, the ready task with the longest path from it
+    CPUs, which are never short; a ``gang`` task needs all its GPUs at once, so with fewer the
+    makespan is infinite. Whenever GPUs are free, the ready task with the longest path from it
     to the end (HLFET priority, durations included; ties by name) starts; a task that does not fit
     waits while smaller ones behind it may start. ``trace`` collects (start, end, name, gpus).
     """
@@ -816,6 +851,8 @@ class _Graph:
         if n_gpus < 1:
             raise ValueError("n_gpus must be >= 1")
         tasks, bottom = self.tasks, self.bottom
+        if any(t.gang and t.gpus > n_gpus for t in tasks):
+            return math.inf  # a gang needs all its GPUs at once
         need = [0 if t.gpus <= 0 else int(math.ceil(min(t.gpus, n_gpus))) for t in tasks]
         waiting = list(self.n_deps)
         ready: dict[int, list[tuple[float, int]]] = {}
@@ -894,9 +931,13 @@ def report(pred: Prediction, ns: Iterable[int] = (1, 4, 8, 24)) -> str:
     through = planmod.STAGES[:planmod.STAGES.index(planmod.TRAIN_BLOCK) + 1]
     upto = _Graph(t for t in pred.tasks if t.stage in through)
     lines.append(f"makespan (list scheduling of the graph, longest path first) on N {unit}:")
+    gang = max((t for t in pred.tasks if t.gang), key=lambda t: (t.gpus, t.name), default=None)
     for n in ns:
-        lines.append(f"  N={n:<3d} whole graph {_hours(whole.schedule(n)):>9}   "
-                     f"through {planmod.TRAIN_BLOCK} {_hours(upto.schedule(n)):>9}")
+        if gang is not None and gang.gpus > n:
+            graph = f"{'-':>9} ({gang.name} is a gang of {gang.gpus:g})"
+        else:
+            graph = f"{_hours(whole.schedule(n)):>9}"
+        lines.append(f"  N={n:<3d} whole graph {graph}   through {planmod.TRAIN_BLOCK} {_hours(upto.schedule(n)):>9}")
     if pred.notes or pred.warnings:
         lines.append("")
     lines += [f"  assumption: {n}" for n in pred.notes]

@@ -27,7 +27,8 @@ from orchestrator.hashing import hash_struct, stage_key
 from orchestrator.plan import Node, Plan, source_of
 from orchestrator.store import Fenced, Store, StoreError, hash_tree
 from orchestrator.usage import PeakMemory
-from workers.common import BadInput, parse, to_dict
+from workers.common import BadInput, key_dict, parse, to_dict
+from workers.group import PEAK_KEY, GroupResources
 
 
 class State(str, enum.Enum):
@@ -98,7 +99,7 @@ def should_retry(error: BaseException, attempts: int, max_retries: int) -> bool:
 
 def node_key(node: Node, input_digests: dict[str, str]) -> str:
     stage = importlib.import_module(f"workers.{node.stage}")
-    return stage_key(stage.STAGE, stage.VERSION, to_dict(node.recipe), input_digests)
+    return stage_key(stage.STAGE, stage.VERSION, key_dict(node.recipe), input_digests)
 
 
 def execute(store_url: str, stage_name: str, recipe: dict, inputs: dict[str, str], key: str,
@@ -122,7 +123,9 @@ def execute(store_url: str, stage_name: str, recipe: dict, inputs: dict[str, str
     for k, ref in inputs.items():
         digest, _, sub = ref.partition("/")
         folders[k] = store.materialize(digest) / sub if sub else store.materialize(digest)
-    work = Path(tempfile.mkdtemp(prefix=f"cityweb-{stage_name}-"))
+    group = GroupResources.from_env() if getattr(rec, "workers", 1) > 1 else None
+    work = Path(tempfile.mkdtemp(prefix=f"cityweb-{stage_name}-",
+                                 dir=store.scratch_dir() if group is not None and group.spread else None))
     out = work / "out"
     out.mkdir()
     t0 = time.time()
@@ -136,6 +139,9 @@ def execute(store_url: str, stage_name: str, recipe: dict, inputs: dict[str, str
         ckpt.check()  # an attempt that was taken over records nothing
         digest = store.put_tree(out)
         used = peak.as_dict()
+        if isinstance(metrics.get(PEAK_KEY), (int, float)):
+            # a group stage: this task only waited; what its node needs is a worker's peak
+            used["peak_rss_gb"] = max(used.get("peak_rss_gb") or 0.0, float(metrics[PEAK_KEY]))
         store.put_action(key, digest, metrics=metrics, wall_s=wall, ray_task_id=_task_id(), usage=used)
         return {"digest": digest, "metrics": metrics, "wall_s": wall, "node_id": _node_id(),
                 "started": t0, "ended": time.time(), "live": dict(live), "usage": used}
@@ -342,6 +348,15 @@ class Driver:
                     runtime_env={"env_vars": env})
         if res.memory_gb:
             opts["memory"] = int(res.memory_gb * 2**30)
+        if getattr(r.node.recipe, "workers", 1) > 1:
+            # a group stage: the task only waits for its Ray Train workers, which take the resources
+            # its workers may spread over nodes only if they all see the store's folders (execute
+            # then works under the store's root, where the inputs are materialized too)
+            spread = self.store.protocol == "local" and not self.store.is_node_local()
+            env[GroupResources.ENV] = GroupResources(res.num_cpus, res.num_gpus, res.memory_gb,
+                                                     res.max_retries, spread).to_env()
+            opts.update(num_cpus=0, num_gpus=0)
+            opts.pop("memory", None)
         own = r.node.stage in OWN_PROCESS
         if own not in self._remote:  # max_calls is the remote function's, not a call option
             self._remote[own] = ray.remote(max_calls=1)(execute) if own else ray.remote(execute)

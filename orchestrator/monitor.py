@@ -340,7 +340,8 @@ def _bar(done: int, total: int, width: int = 20) -> str:
     return "[" + "#" * filled + "." * (width - filled) + "]"
 
 
-HEADLINE = ("psnr", "ssim", "lpips", "baked_psnr", "steps", "n_blocks", "n_images", "n_cameras")
+HEADLINE = ("psnr", "ssim", "lpips", "baked_psnr", "steps", "workers", "worker_peak_rss_gb", "n_blocks", "n_images",
+            "n_cameras")
 
 
 def node_table(rows, predicted: dict[str, tuple[float, float]] | None = None) -> str:

@@ -181,3 +181,41 @@ def test_far_precision_frames_and_empty_rays():
     # a ray pointing away from everything: no samples, background only
     away = composite(cut0, o[:1], torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64), 1e9, 0.25, None)
     assert away["n_samples"] == 0 and torch.allclose(away["rgb"], torch.full((1, 3), 0.25))
+
+
+def test_renders_of_disjoint_block_sets_concatenate_into_the_cut():
+    """What a group of workers does (workers.group): each renders its own blocks alone, the renders
+    are put back in cut order, and the blend of the whole equals composite() on all blocks - also
+    the mixture of the blocks' own MLPs summed share by share, and the gradients of every block."""
+    from citymath.composite import BlockRenders, mixture_residual, render_each
+
+    cut = grid_cut()
+    for pb in cut:
+        pb.model.requires_grad_(True)
+    o, d = camera_rays((-25.0, -18.0, 20.0), n=80, seed=3)
+    bg = torch.rand(80, 3, generator=torch.Generator().manual_seed(0))
+    shares = [[0, 3], [1, 2]]  # two workers' cut positions
+
+    def render(o, d, t_min, jitter, early_stop, grad):
+        parts = [render_each([cut[k] for k in pos], o, d, t_min, jitter, early_stop, grad) for pos in shares]
+        order = [k for pos in shares for k in pos]
+        inv = [order.index(k) for k in range(len(cut))]
+
+        def whole(name):
+            return torch.cat([getattr(p, name) for p in parts], 1)[:, inv]
+
+        br = BlockRenders(whole("colours"), whole("alphas"), whole("tau"), whole("first_t"),
+                          sum(p.n_samples for p in parts))
+        mixes = [mixture_residual([cut[k].model for k in pos], pos) for pos in shares]
+        return br, lambda *a: sum(mix(*a) for mix in mixes)
+
+    for mlp in (None, "mixture", cut[2].model.deferred):
+        ref = composite(cut, o, d, 0.0, bg, mlp, grad=True)
+        got = composite(cut, o, d, 0.0, bg, mlp, grad=True, render=render)
+        for k in ("rgb", "opacity", "depth", "block_weight", "order"):
+            assert torch.allclose(got[k].float(), ref[k].float(), atol=1e-6), (mlp, k)
+        assert got["n_samples"] == ref["n_samples"]
+        g_ref = torch.autograd.grad(ref["rgb"].sum(), [p for pb in cut for p in pb.model.field.parameters()])
+        g_got = torch.autograd.grad(got["rgb"].sum(), [p for pb in cut for p in pb.model.field.parameters()])
+        for a, b in zip(g_ref, g_got):
+            assert torch.allclose(a, b, atol=1e-6)

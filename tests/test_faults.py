@@ -306,3 +306,59 @@ def test_lost_driver_rerun_recomputes_nothing_finished(cluster, workdir):
         f.write(json.dumps({"driver_kill": {"finished_before_kill": sorted(finished),
                                             "rerun_cached": len(cached), "rerun_computed": sorted(computed)}}))
     print(f"driver kill: {len(finished)} finished nodes cached on rerun, computed {sorted(computed)}")
+
+
+def ray_train_worker_pids() -> list[int]:
+    """PIDs of the Ray Train worker actors running on this machine."""
+    pids = []
+    for p in Path("/proc").iterdir():
+        if not p.name.isdigit():
+            continue
+        try:
+            cmd = (p / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if cmd.startswith(b"ray::RayTrainWorker"):
+            pids.append(int(p.name))
+    return sorted(pids)
+
+
+def test_lost_refine_worker_resumes_the_group(cluster, workdir):
+    """Joint refinement on 2 Ray Train workers (issue 19): one worker SIGKILLed mid-refinement; Ray
+    Train restarts the group, which resumes from the newest step both workers saved in the store,
+    and the run succeeds."""
+    from orchestrator.hashing import hash_struct
+
+    cfg = fault_config(workdir, "faults-g.yaml", refine={"workers": 2, "steps": 3000, "ckpt_every": 25})
+    store = Store(workdir / "store")
+    log = workdir / "run3.log"
+    proc = driver(cluster, cfg, log)
+    try:
+        def both_saved():
+            node = latest_run(store, "").get("nodes", {}).get("refine", {})
+            if not node.get("key") or node.get("state") != "running":
+                return None
+            parts = [store.checkpointer(hash_struct(["CheckpointPart", node["key"], f"worker-{r}-of-2"]))
+                     for r in range(2)]
+            steps = [max(p.steps() or [0]) for p in parts]
+            pids = ray_train_worker_pids()
+            return (steps, pids) if min(steps) >= 50 and len(pids) == 2 else None
+
+        steps, pids = wait_for(both_saved, 420, "both refine workers past a checkpoint", proc, log)
+        os.kill(pids[-1], signal.SIGKILL)
+        rc = proc.wait(timeout=600)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    out = log.read_text()
+    assert rc == 0, out[-4000:]
+    rec = latest_run(store)
+    node = rec["nodes"]["refine"]
+    assert rec["state"] == "succeeded" and node["state"] == "done"
+    assert node["metrics"]["workers"] == 2 and node["metrics"]["steps"] == 3000
+    lines = [json.loads(x) for x in (store.materialize(node["outputs"]) / "log.jsonl").read_text().splitlines()]
+    resumed = [x["from_step"] for x in lines if x.get("event") == "resumed"]
+    assert resumed and resumed[-1] >= min(steps), (resumed, steps)
+    with open(workdir / "fault_evidence.json", "a") as f:
+        f.write(json.dumps({"refine_worker_kill": {"saved_when_killed": steps, "resumed_from": resumed[-1]}}))
+    print(f"refine worker kill: saved {steps}, resumed from {resumed[-1]}")

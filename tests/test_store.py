@@ -534,6 +534,32 @@ def test_checkpoint_fencing_stops_an_orphaned_attempt(store, tmp_path):
     y.check()
 
 
+def test_checkpointer_parts_at_and_pickling(store, tmp_path):
+    """A group's workers (refine on Ray Train): each worker's part is a key of its own, claimed and
+    fenced on its own; ``at`` reads one step; the stage's checkpointer travels to the workers by
+    pickle (a Ray Train worker unpickles it, then opens its part)."""
+    import pickle
+
+    from orchestrator.hashing import hash_struct
+    from orchestrator.store import Fenced
+
+    key = key_of("refine[group]")
+    stage = store.checkpointer(key, claim=True)
+    moved = pickle.loads(pickle.dumps(stage))
+    w0, w1 = moved.part("worker-0-of-2"), moved.part("worker-1-of-2")
+    assert w0.key == hash_struct(["CheckpointPart", key, "worker-0-of-2"]) and w0.key != w1.key != key
+    for step in (2, 4):
+        w0.save(step, make_folder(tmp_path / f"w0-{step}", {"s": b"w0 %d" % step}))
+    w1.save(2, make_folder(tmp_path / "w1-2", {"s": b"w1 2"}))
+    assert w0.steps() == [2, 4] and w1.steps() == [2] and stage.steps() == []
+    assert read_folder(w0.at(2)) == {"s": b"w0 2"} and w1.at(4) is None
+    retry = stage.part("worker-0-of-2")  # the group restarted: worker 0 claims its part again
+    assert retry.steps() == [2, 4]
+    with pytest.raises(Fenced):
+        w0.save(6, make_folder(tmp_path / "w0-6", {"s": b"late"}))
+    w1.save(4, make_folder(tmp_path / "w1-4", {"s": b"w1 4"}))  # worker 1's part is not fenced by it
+
+
 def test_checkpointer_reads_pointers_without_an_epoch(store, tmp_path):
     """Pointers written before fencing (``step_N.json``) are epoch 0: read, resumed, pruned."""
     key = key_of("train_block[old]")

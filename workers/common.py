@@ -145,11 +145,15 @@ def read_yaml(path: str | os.PathLike, what: str = "file") -> Any:
     return load_yaml(text, str(path), what)
 
 
-def doc(text: str, default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING):
-    """A dataclass field with its documentation attached (shown by ``describe``)."""
+def doc(text: str, default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING,
+        key: bool = True):
+    """A dataclass field with its documentation attached (shown by ``describe``). ``key=False``: a
+    field that changes how a stage runs, not what it computes (its worker count: the result is the
+    same up to float rounding), left out of cache keys (:func:`key_dict`)."""
+    meta = {"doc": text, "key": key}
     if default_factory is not dataclasses.MISSING:
-        return dataclasses.field(default_factory=default_factory, metadata={"doc": text})
-    return dataclasses.field(default=default, metadata={"doc": text})
+        return dataclasses.field(default_factory=default_factory, metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
 
 
 def _type_name(tp: Any) -> str:
@@ -404,6 +408,13 @@ def cli_result(body: typing.Callable[[], dict]) -> int:
     return 0
 
 
+def key_dict(recipe: Any) -> dict:
+    """:func:`to_dict` of a recipe without its ``key=False`` fields (:func:`doc`): what enters its
+    stage's cache key. ``refine``'s ``workers: 2`` and ``workers: 1`` give the same key."""
+    return {f.name: to_dict(getattr(recipe, f.name)) for f in dataclasses.fields(recipe)
+            if f.metadata.get("key", True)}
+
+
 def to_dict(obj: Any) -> Any:
     """Plain JSON-able form of a (nested) recipe dataclass."""
     if dataclasses.is_dataclass(obj):
@@ -472,6 +483,16 @@ class Checkpointer(Protocol):
     def save(self, step: int, folder: Path) -> None:
         """Persist ``folder`` (the stage's checkpoint files) as the checkpoint of ``step``."""
 
+    def steps(self) -> list[int]:
+        """The saved steps, oldest first."""
+
+    def at(self, step: int) -> Path | None:
+        """A read-only folder holding the checkpoint of ``step``, or None."""
+
+    def part(self, name: str) -> "Checkpointer":
+        """The checkpoints of one worker of a group (``name``: its rank and the group's size), kept
+        apart from the stage's and from the other workers'; opened in the worker's process."""
+
 
 class FolderCheckpointer:
     """Checkpoints as ``root/step_NNNNNNNN`` folders, made visible by an atomic rename."""
@@ -481,10 +502,21 @@ class FolderCheckpointer:
         self.keep = keep
 
     def latest(self) -> Path | None:
+        steps = self.steps()
+        return self.at(steps[-1]) if steps else None
+
+    def steps(self) -> list[int]:
         if not self.root.is_dir():
-            return None
-        steps = sorted(p for p in self.root.iterdir() if p.name.startswith("step_") and p.is_dir())
-        return steps[-1] if steps else None
+            return []
+        return sorted(int(p.name[len("step_"):]) for p in self.root.iterdir()
+                      if p.name.startswith("step_") and p.is_dir())
+
+    def at(self, step: int) -> Path | None:
+        path = self.root / f"step_{step:08d}"
+        return path if path.is_dir() else None
+
+    def part(self, name: str) -> "FolderCheckpointer":
+        return FolderCheckpointer(self.root / name, self.keep)
 
     def save(self, step: int, folder: Path) -> None:
         self.root.mkdir(parents=True, exist_ok=True)

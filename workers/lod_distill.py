@@ -70,7 +70,8 @@ import torch
 
 from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
                             describe, doc, empty_output, load_recipe, need, num, read_json, to_dict)
-from workers.rays import BlockMasks, NearBounds, PixelRays, cache_pixels, check_cache, evaluate_cut, make_view, viewer_scale
+from workers.rays import (BlockMasks, NearBounds, PixelRays, cache_pixels, check_cache, evaluate_cut, make_view,
+                          viewer_scale, voxel_size)
 from workers.submodel import (Heartbeat, Log, configure, freeze, inputs_digest, level_schedule, load_block_model,
                               load_checkpoint, lr_schedule, mlp_meta, parse_models, partition_keys, placed,
                               save_checkpoint, submodel_folder, write_submodel)
@@ -314,7 +315,7 @@ class Distiller:
                                      b.owned, *self.slab).view(full.mask.shape)
             self.views.append(full)
             if recipe.eval_lod:
-                s, self.handover = viewer_scale(self.scene.cameras[k], [b], {b.id: self.student})
+                s, self.handover = viewer_scale(self.scene.cameras[k], [b], {b.id: voxel_size(self.student, b)})
                 v = make_view(self.scene, k, s, self.near)
                 vo, vd = v.rays()
                 v.mask = inside_mask(vo, vd, torch.full((vo.shape[0],), v.near, dtype=torch.float64), b.owned,

@@ -299,11 +299,12 @@ def voxel_size(model, block) -> float:
     return 4.0 / (res * float(block.scale))
 
 
-def viewer_scale(cam, blocks, models: dict) -> tuple[float, float]:
+def viewer_scale(cam, blocks, voxels: dict[str, float]) -> tuple[float, float]:
     """(image scale, handover distance) at which the viewer (focal length of ``cam``, 1 texel per pixel)
-    would use the level of ``blocks``: s = min(1, dist / handover), dist = nearest block box."""
+    would use the level of ``blocks`` (``voxels``: :func:`voxel_size` by block id): s = min(1, dist /
+    handover), dist = nearest block box."""
     f = math.sqrt(cam.fx * cam.fy)
-    hand = max(voxel_size(models[b.id], b) for b in blocks) * f
+    hand = max(voxels[b.id] for b in blocks) * f
     dist = min(box_distance(cam.center, b) for b in blocks)
     return min(1.0, max(dist, 1e-9) / hand), hand
 
@@ -314,11 +315,12 @@ def z_slab(blocks) -> tuple[float, float]:
 
 @torch.no_grad()
 def evaluate_cut(cut, views: list[View], mlp, early_stop: float = 1e-4, seam_boxes=None, slab=None,
-                 chunk: int = 8192, device="cpu", targets: list | None = None, preds: list | None = None) -> dict:
+                 chunk: int = 8192, device="cpu", targets: list | None = None, preds: list | None = None,
+                 render=None) -> dict:
     """PSNR (mean over views, pooled), SSIM and, with ``seam_boxes``/``slab``, the seam PSNR (pooled
     over pixels whose ray crosses >= 2 of those prisms inside the slab) of a cut on ``views``.
     ``targets``: images to compare with instead of the photos; ``preds``: a list that receives the
-    renders (H, W, 3)."""
+    renders (H, W, 3); ``render``: ``citymath.composite.composite``'s (a cut spread over a group)."""
     from citymath.composite import composite, seam_mask
     from citymath.metrics import mse_to_psnr, psnr, ssim
 
@@ -329,7 +331,8 @@ def evaluate_cut(cut, views: list[View], mlp, early_stop: float = 1e-4, seam_box
     for i, v in enumerate(views):
         h, w = v.image.shape[:2]
         vo, vd = v.rays()
-        out = composite(cut, vo.to(device), vd.to(device), v.near, 1.0, mlp, early_stop=early_stop, chunk=chunk)
+        out = composite(cut, vo.to(device), vd.to(device), v.near, 1.0, mlp, early_stop=early_stop, chunk=chunk,
+                        render=render)
         pred = out["rgb"].clamp(0, 1).cpu().view(h, w, 3)
         if preds is not None:
             preds.append(pred)

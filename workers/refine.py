@@ -63,7 +63,9 @@ import argparse
 import copy
 import dataclasses
 import math
+import os
 import sys
+import tempfile
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -73,10 +75,11 @@ import numpy as np
 import torch
 
 from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
-                            describe, doc, empty_output, load_recipe, metrics_line, need, read_json, save_tensors,
-                            to_dict, write_json)
+                            describe, doc, empty_output, key_dict, load_recipe, metrics_line, need, parse, read_json,
+                            save_tensors, to_dict, write_json)
+from workers.group import PEAK_KEY, Group, GroupResources, assign, launch, peak_rss_gb
 from workers.rays import (BlockMasks, NearBounds, PixelRays, View, cache_pixels, check_cache, evaluate_cut, make_view,
-                          viewer_scale, z_slab)
+                          viewer_scale, voxel_size, z_slab)
 from workers.submodel import (Heartbeat, Log, configure, freeze, inputs_digest, load_block_model, load_checkpoint,
                               parse_models, partition_keys, placed, save_checkpoint, submodel_folder, write_submodel)
 
@@ -126,6 +129,9 @@ class Recipe:
                                  "lattice (MERF trains so): what bake stores is then what was refined "
                                  "(the continuous fields lose 2-5 dB in the bake; phase 2 costs ~8x)", True)
     ckpt_every: int = doc("phase-2 steps between checkpoints (0: none)", 100)
+    workers: int = doc("workers of one refinement (Ray Train, each owning a share of the submodels; "
+                       "1: this process). Resources per worker: resources.refine. The result equals one "
+                       "worker's up to float rounding, so it is not part of the cache key", 1, key=False)
     pixel_cache_mb: float = doc("host memory for the stage's training pixels (7 bytes each: index and "
                                 "colour; rays are built per batch): with more pixels, a uniform random "
                                 "subset that fits (seeded); must hold one batch", 4096.0)
@@ -151,6 +157,7 @@ class Recipe:
         need(self, self.eval_max_views >= 0, "eval_max_views", ">= 0")
         need(self, 0 < self.eval_scale <= 1, "eval_scale", "a scale in (0, 1]")
         need(self, self.ckpt_every >= 0, "ckpt_every", ">= 0")
+        need(self, self.workers >= 1, "workers", ">= 1")
 
 
 # ------------------------------------------------------------------------------------ the inputs
@@ -169,8 +176,24 @@ def _require_seams(partition: Path) -> None:
 # ---------------------------------------------------------------------------------------- the stage
 
 
+def block_loads(part, inputs: dict[str, Path]) -> list[float]:
+    """What a block costs the worker that owns it, per block of ``part``: its share of the level-0
+    training rays (the rays its fields render; coarse blocks see the same rays in a quarter of the
+    steps) plus its share of the parameter bytes (``model.safetensors``: fields and Adam state)."""
+    rays = [float(b.n_rays if b.level == 0 else 0) for b in part.blocks]
+    size = [float((submodel_folder(inputs[f"model:{b.id}"], b.id) / "model.safetensors").stat().st_size)
+            for b in part.blocks]
+    tr, ts = max(sum(rays), 1.0), max(sum(size), 1.0)
+    return [r / tr + z / ts for r, z in zip(rays, size)]
+
+
 class Refiner:
-    def __init__(self, recipe: Recipe, inputs: dict[str, Path], device, log):
+    """The refinement's state on one worker of a :class:`workers.group.Group` (the whole of it in a
+    group of one): the submodels this worker owns (``owner``, from :func:`workers.group.assign` over
+    :func:`block_loads`), the shared MLP (a replica on every worker), the training pixels and the
+    held-out views (all of them on every worker: each draws the same batches)."""
+
+    def __init__(self, recipe: Recipe, inputs: dict[str, Path], device, log, group: Group | None = None):
         from citymath.deferred_mlp import DeferredMLP
         from workers.ingest import Scene
         from workers.partition import Partition
@@ -178,29 +201,37 @@ class Refiner:
         self.recipe = recipe
         self.device = device
         self.log = log
+        self.group = group or Group.single(device)
+        g = self.group
         self.scene = Scene.load(inputs["scene"])
         self.part = Partition.load(inputs["partition"])
         part = self.part
-        missing = [b.id for b in part.blocks if f"model:{b.id}" not in inputs]
-        if missing:
-            raise BadInput(f"inputs: no submodel for block(s) {', '.join(missing)} (expected 'model:<id>' "
-                           f"for every block of every level; got {sorted(inputs)})")
-        unknown = sorted(k for k in inputs if k.startswith("model:") and k[len("model:"):] not in
-                         {b.id for b in part.blocks})
-        if unknown:
-            raise BadInput(f"inputs: {unknown[0]}: no such block in the partition")
+        check_models(part, inputs)
+        owner = assign(block_loads(part, inputs), g.world) if g.world > 1 else [0] * len(part.blocks)
+        self.owner = {b.id: w for b, w in zip(part.blocks, owner)}
         self.models = {}
         self.src_meta = {}
         for b in part.blocks:
+            if self.owner[b.id] != g.rank:
+                continue
             folder = submodel_folder(inputs[f"model:{b.id}"], b.id)
             self.models[b.id] = load_block_model(folder, b, f"model:{b.id}", device)
             self.src_meta[b.id] = read_json(folder / "model.json", "model.json")
         self.levels = sorted({b.level for b in part.blocks})
-        self.cuts = {l: [placed(b, self.models[b.id]) for b in part.level_blocks(l)] for l in self.levels}
+        # per level: this worker's blocks in cut order, and every worker's positions in the cut
+        self.cuts = {l: [placed(b, self.models[b.id]) for b in part.level_blocks(l) if b.id in self.models]
+                     for l in self.levels}
+        self.positions = {l: [[k for k, b in enumerate(part.level_blocks(l)) if self.owner[b.id] == w]
+                              for w in range(g.world)] for l in self.levels}
         lv0 = part.level_blocks(0)
         self.seam_boxes = [b.owned for b in lv0]
         self.slab = z_slab(lv0)
-        lambertian = {m.cfg.lambertian for m in self.models.values()}
+        shared = {}
+        for info in g.gather_objects({bid: {"lambertian": m.cfg.lambertian, "voxel": voxel_size(m, part.block(bid)),
+                                            "hidden": m.cfg.deferred_hidden, "layers": m.cfg.deferred_layers}
+                                      for bid, m in self.models.items()}):
+            shared.update(info)
+        lambertian = {v["lambertian"] for v in shared.values()}
         if len(lambertian) > 1:
             raise BadInput("inputs: some submodels are lambertian and some are not; refine needs one kind")
         self.lambertian = lambertian.pop()
@@ -210,16 +241,18 @@ class Refiner:
         self.gen = torch.Generator().manual_seed(seed)
         self.mlp = None
         if not self.lambertian:
-            m0 = self.models[max(lv0, key=lambda b: (b.n_rays, b.id)).id]
-            cfg = m0.cfg
-            width = recipe.mlp_hidden or cfg.deferred_hidden
-            if width < cfg.deferred_hidden and recipe.mlp_init == "largest":
+            b0 = max(lv0, key=lambda b: (b.n_rays, b.id))
+            src = shared[b0.id]
+            width = recipe.mlp_hidden or src["hidden"]
+            if width < src["hidden"] and recipe.mlp_init == "largest":
                 raise BadInput(f"recipe: mlp_hidden {width} is narrower than the blocks' deferred MLPs "
-                               f"({cfg.deferred_hidden}): mlp_init 'largest' cannot start from one")
-            self.mlp = DeferredMLP(width, cfg.deferred_layers).to(device)
+                               f"({src['hidden']}): mlp_init 'largest' cannot start from one")
+            self.mlp = DeferredMLP(width, src["layers"]).to(device)
             if recipe.mlp_init == "largest":
-                embed_mlp(self.mlp, m0.deferred)
-            self.mlp_source = m0.meta.get("block") if recipe.mlp_init == "largest" else "fresh"
+                if b0.id in self.models:
+                    embed_mlp(self.mlp, self.models[b0.id].deferred)
+                g.broadcast(list(self.mlp.parameters()), self.owner[b0.id])
+            self.mlp_source = b0.id if recipe.mlp_init == "largest" else "fresh"
         # fields trainable in phase 2, the blocks' own MLPs never (replaced by the shared one)
         for m in self.models.values():
             freeze(m)
@@ -254,8 +287,9 @@ class Refiner:
             for l in self.levels[1:]:
                 blocks = part.level_blocks(l)
                 vs, hs = [], []
+                voxels = {b.id: shared[b.id]["voxel"] for b in blocks}
                 for k in evals:
-                    s, hand = viewer_scale(self.scene.cameras[k], blocks, self.models)
+                    s, hand = viewer_scale(self.scene.cameras[k], blocks, voxels)
                     vs.append(make_view(self.scene, k, s, self.near))
                     hs.append(s)
                 self.lod_views[l] = vs
@@ -277,16 +311,44 @@ class Refiner:
             return None
         return "mixture" if before else self.mlp
 
+    def mixture(self, level: int):
+        """The blocks' own deferred MLPs blended by their blend weights (``citymath.composite``'s
+        ``mixture_residual``), the whole cut of ``level``'s: this worker's blocks' share, summed over
+        the group (non-lambertian blocks only: refine refuses a mix)."""
+        from citymath.composite import mixture_residual
+
+        g = self.group
+        if g.world == 1:
+            return mixture_residual([pb.model for pb in self.cuts[level]])
+        return mixture_residual([pb.model for pb in self.cuts[level]], self.positions[level][g.rank],
+                                lambda res: g.all_reduce(res))
+
+    def render(self, level: int):
+        """``citymath.composite.composite``'s ``render`` for ``level``'s cut: this worker's blocks
+        rendered, the group's renders gathered (None in a group of one: the cut is all here)."""
+        from citymath.composite import render_each
+
+        g = self.group
+        if g.world == 1:
+            return None
+        n_blocks = len(self.part.level_blocks(level))
+
+        def render(o, d, t_min, jitter, early_stop, grad):
+            br = render_each(self.cuts[level], o, d, t_min, jitter, early_stop, grad)
+            return g.gather_renders(br, self.positions[level], n_blocks), self.mixture(level)
+
+        return render
+
     def evaluate(self, tag: str, before: bool = False) -> dict:
         r = self.recipe
         mlp = self.mlp_or_mixture(before)
         res = {"tag": tag}
         ev = evaluate_cut(self.cuts[0], self.views0, mlp, r.early_stop, self.seam_boxes, self.slab,
-                          device=self.device)
+                          device=self.device, render=self.render(0))
         res.update({f"l0_{k}": v for k, v in ev.items()})
         for l, views in self.lod_views.items():
-            ev_c = evaluate_cut(self.cuts[l], views, mlp, r.early_stop, device=self.device)
-            ev_f = evaluate_cut(self.cuts[0], views, mlp, r.early_stop, device=self.device)
+            ev_c = evaluate_cut(self.cuts[l], views, mlp, r.early_stop, device=self.device, render=self.render(l))
+            ev_f = evaluate_cut(self.cuts[0], views, mlp, r.early_stop, device=self.device, render=self.render(0))
             res[f"lod{l}_psnr"] = ev_c["psnr"]
             res[f"lod{l}_ssim"] = ev_c["ssim"]
             res[f"lod{l}_fine_psnr"] = ev_f["psnr"]
@@ -305,7 +367,7 @@ class Refiner:
             idx = torch.randperm(len(self.rays), generator=self.gen)[:n]
             rs = self.rays.take(idx)
             out = composite(self.cuts[l], rs.o.to(self.device), rs.d.to(self.device), rs.near.to(self.device), 0.0,
-                            None, early_stop=r.early_stop, chunk=8192)
+                            None, early_stop=r.early_stop, chunk=8192, render=self.render(l))
             pools[l] = {"diffuse": out["diffuse"], "features": out["features"], "opacity": out["opacity"],
                         "d": rs.d.float().to(self.device), "rgb": rs.rgb.to(self.device),
                         "weight": out["block_weight"]}
@@ -314,18 +376,10 @@ class Refiner:
     def mixture_target(self, level: int, pool: dict, idx: torch.Tensor, rgb_d: torch.Tensor) -> torch.Tensor:
         """The blocks' own deferred MLPs blended by their blend weights (``citymath.composite``'s
         ``mlp="mixture"``) on pool rays ``idx``: what the independent blocks rendered."""
-        blocks = self.cuts[level]
-        have = [k for k, pb in enumerate(blocks) if getattr(pb.model, "deferred", None) is not None]
-        feats, dirs = pool["features"][idx], pool["d"][idx]
-        if not have:
+        residual = self.mixture(level)
+        if residual is None:
             return rgb_d
-        w = pool["weight"][idx][:, have]
-        tot = w.sum(1, keepdim=True)
-        w = torch.where(tot > 1e-6, w / tot.clamp(min=1e-6), torch.full_like(w, 1.0 / len(have)))
-        res = 0.0
-        for j, k in enumerate(have):
-            res = res + w[:, j:j + 1] * blocks[k].model.deferred(rgb_d, feats, dirs)
-        return rgb_d + res
+        return rgb_d + residual(rgb_d, pool["features"][idx], pool["d"][idx], pool["weight"][idx])
 
     def phase1(self, logw) -> None:
         from citymath import losses
@@ -362,6 +416,7 @@ class Refiner:
             loss = losses.charbonnier(pred, target, r.charbonnier_eps)
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            self.group.average_grads(params)
             opt.step()
         self.phase = 1
 
@@ -402,12 +457,15 @@ class Refiner:
         rs = self.rays.take(idx)
         dev = self.device
         out = composite(self.cuts[level], rs.o.to(dev), rs.d.to(dev), rs.near.to(dev), bg.to(dev),
-                        self.mlp_or_mixture(False), jitter=jitter.to(dev), early_stop=r.early_stop, grad=True)
+                        self.mlp_or_mixture(False), jitter=jitter.to(dev), early_stop=r.early_stop, grad=True,
+                        render=self.render(level))
         loss = losses.charbonnier(out["rgb"], rs.rgb.to(dev), r.charbonnier_eps)
         opt.zero_grad(set_to_none=True)
         if loss.requires_grad:
             loss.backward()
-            opt.step()
+        # the MLP's replicas took the same gradient; the mean keeps them equal where rounding could not
+        self.group.average_grads(list(self.mlp_params.values()))
+        opt.step()
         lv = float(loss.detach())
         if not math.isfinite(lv):
             raise FloatingPointError(f"refine: loss is {lv} at step {step}")
@@ -425,17 +483,62 @@ class Refiner:
 
 
 def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer | None = None, log=None) -> dict:
-    """Refine all submodels jointly with one shared deferred MLP (see the module doc)."""
+    """Refine all submodels jointly with one shared deferred MLP (see the module doc), in this
+    process or, with ``recipe.workers`` > 1, on a Ray Train group (:func:`run_group`)."""
     check_inputs(inputs, "refine", ["scene", "partition"], prefixes=["model:"])
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    log = log or (lambda s: print(s, file=sys.stderr, flush=True))
-    threads, device = configure()
-    t_start = time.perf_counter()
     _require_seams(Path(inputs["partition"]))
-    R = Refiner(recipe, inputs, device, log)
+    if recipe.workers > 1:
+        return run_group(recipe, inputs, out, ckpt, log)
+    threads, device = configure()
+    return refine(recipe, inputs, out, ckpt, log, Group.single(device), threads)
+
+
+def run_group(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer | None, log) -> dict:
+    """:func:`refine` on ``recipe.workers`` Ray Train workers (``workers.group.launch``; resources per
+    worker from ``$CITYWEB_GROUP``), each owning a share of the submodels; rank 0 writes the shared
+    outputs and returns the metrics. Bad input is refused here, before any worker starts."""
+    from workers.partition import Partition
+
+    check_models(Partition.load(inputs["partition"]), inputs)
+    res = GroupResources.from_env()
+    (log or (lambda s: print(s, file=sys.stderr, flush=True)))(
+        f"refine: {recipe.workers} workers ({res.num_cpus:g} CPU, {res.num_gpus:g} GPU each)")
+    # beside the output, where every worker can write (also across nodes when the group spreads)
+    with tempfile.TemporaryDirectory(prefix=".refine-group-", dir=out.parent) as tmp:
+        result = Path(tmp) / "result.json"
+        config = {"recipe": to_dict(recipe), "inputs": {k: str(v) for k, v in inputs.items()}, "out": str(out),
+                  "ckpt": ckpt, "result": str(result)}
+        launch(group_main, config, recipe.workers, res, name=f"refine-{os.getpid()}-{time.time_ns()}")
+        return read_json(result, "refine result")
+
+
+def group_main(config: dict) -> None:
+    """The body of each Ray Train worker of :func:`run_group`."""
+    threads, _ = configure()
+    g = Group.current()
+    recipe = parse(Recipe, config["recipe"], "refine")
+    inputs = {k: Path(v) for k, v in config["inputs"].items()}
+    log = (lambda s: print(s, file=sys.stderr, flush=True)) if g.lead else (lambda s: None)
+    result = refine(recipe, inputs, Path(config["out"]), config["ckpt"], log, g, threads)
+    if g.lead:
+        write_json(Path(config["result"]), result)
+
+
+def refine(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer | None, log, group: Group,
+           threads: int) -> dict:
+    """The phases (module doc) on one worker of ``group``: each worker saves its own checkpoints
+    (``ckpt.part``) and writes its own blocks' folders; the lead writes the log, the shared MLP and
+    ``modelset.json``."""
+    log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+    g = group
+    t_start = time.perf_counter()
+    R = Refiner(recipe, inputs, g.device, log, g)
     digest = inputs_digest(recipe, {k: submodel_folder(v, k[len("model:"):]) for k, v in inputs.items()
                                     if k.startswith("model:")})
+    if ckpt is not None and g.world > 1:
+        ckpt = ckpt.part(f"worker-{g.rank}-of-{g.world}")
     opt = R.make_opt()
     resumed, results, lines = resume(R, ckpt, opt, digest)
     setup_s = time.perf_counter() - t_start
@@ -448,7 +551,9 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
         t_last = now
         return R.wall
 
-    L = Log(lines).open(out / "log.jsonl")
+    L = Log(lines)
+    if g.lead:
+        L.open(out / "log.jsonl")
 
     def logw(obj: dict) -> None:
         L.write({"phase": R.phase, "step": R.step, "wall_s": round(tick(), 3), **obj})
@@ -456,9 +561,10 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     if resumed is not None:
         logw({"event": "resumed", "from_step": resumed})
     else:
-        logw({"event": "start", "blocks": len(R.models), "levels": R.levels, "rays": len(R.rays),
-              "eval_views": len(R.views0), "threads": threads, "device": str(device), "setup_s": round(setup_s, 3),
-              "mlp_init": getattr(R, "mlp_source", None), "lod_views": {str(k): v for k, v in R.lod_info.items()}})
+        logw({"event": "start", "blocks": len(R.part.blocks), "levels": R.levels, "rays": len(R.rays),
+              "eval_views": len(R.views0), "threads": threads, "device": str(g.device), "setup_s": round(setup_s, 3),
+              "workers": g.world, "mlp_init": getattr(R, "mlp_source", None),
+              "lod_views": {str(k): v for k, v in R.lod_info.items()}})
     if "before" not in results:
         record(R, results, "before", "before", logw, log, before=True)
     if recipe.simulate_lattice:
@@ -468,25 +574,62 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
         R.phase1(logw)
         R.phase = 1
         record(R, results, "mlp_only", "after phase 1", logw, log)
+    steps0 = R.step
+    sent0 = g.bytes_sent
     loss, t_train = joint_phase(R, opt, ckpt, digest, results, L, logw, tick)
+    sent = (g.bytes_sent - sent0) / max(1, R.step - steps0)
     R.set_trainable(False)
     record(R, results, "after", "after", logw, log, loss=loss, train_s=round(t_train, 3))
     write_model_set(out, R, results)
     L.close()
+    # also a barrier: every worker's blocks are written when the lead returns
+    peaks, sent = zip(*g.gather_objects((round(peak_rss_gb(), 3), sent)))
     b0, a0 = results["before"], results["after"]
-    return {"wall_s": round(R.wall, 3), "steps": R.step, "mlp_steps": recipe.mlp_steps, "blocks": len(R.models),
-            "levels": len(R.levels), "threads": threads, "device": str(device), "train_rays": len(R.rays),
-            "before": b0, "mlp_only": results.get("mlp_only"), "after": a0,
-            "psnr_before": b0["l0_psnr"], "psnr_after": a0["l0_psnr"],
-            "seam_psnr_before": b0.get("l0_seam_psnr"), "seam_psnr_after": a0.get("l0_seam_psnr")}
+    out_metrics = {"wall_s": round(R.wall, 3), "steps": R.step, "mlp_steps": recipe.mlp_steps,
+                   "blocks": len(R.part.blocks), "levels": len(R.levels), "threads": threads, "device": str(g.device),
+                   "train_rays": len(R.rays), "workers": g.world,
+                   "before": b0, "mlp_only": results.get("mlp_only"), "after": a0,
+                   "psnr_before": b0["l0_psnr"], "psnr_after": a0["l0_psnr"],
+                   "seam_psnr_before": b0.get("l0_seam_psnr"), "seam_psnr_after": a0.get("l0_seam_psnr")}
+    if g.world > 1:
+        out_metrics.update({PEAK_KEY: max(peaks), "worker_peaks_rss_gb": list(peaks),
+                            # what each worker sends reaches every other one
+                            "exchange_mb_per_step": round(sum(sent) * (g.world - 1) / 1e6, 4),
+                            "worker_blocks": [sorted(b for b, w in R.owner.items() if w == r) for r in range(g.world)]})
+    return out_metrics
+
+
+def check_models(part, inputs: dict) -> None:
+    """BadInput unless ``inputs`` holds one ``model:<id>`` per block of the partition and no other."""
+    missing = [b.id for b in part.blocks if f"model:{b.id}" not in inputs]
+    if missing:
+        raise BadInput(f"inputs: no submodel for block(s) {', '.join(missing)} (expected 'model:<id>' "
+                       f"for every block of every level; got {sorted(inputs)})")
+    unknown = sorted(k for k in inputs if k.startswith("model:") and k[len("model:"):] not in
+                     {b.id for b in part.blocks})
+    if unknown:
+        raise BadInput(f"inputs: {unknown[0]}: no such block in the partition")
 
 
 def resume(R: Refiner, ckpt: Checkpointer | None, opt, digest: str) -> tuple[int | None, dict, list[dict]]:
-    """(step resumed from, results so far, log lines so far) from ``ckpt``'s newest checkpoint, its
-    state restored into ``R`` and ``opt``; (None, {}, []) without one."""
-    if ckpt is None or ckpt.latest() is None:
+    """(step resumed from, results so far, log lines so far) from ``ckpt``'s newest checkpoint (in a
+    group: the newest step that every worker saved and can read), its state restored into ``R`` and
+    ``opt``; (None, {}, []) without one."""
+    g = R.group
+    if g.world == 1:
+        folder = None if ckpt is None else ckpt.latest()
+    else:
+        folder = None
+        mine = set() if ckpt is None else set(ckpt.steps())
+        common = set.intersection(*[set(s) for s in g.gather_objects(sorted(mine))])
+        for step in sorted(common, reverse=True):
+            folder = ckpt.at(step)
+            if all(g.gather_objects(folder is not None)):
+                break
+            folder = None
+    if folder is None:
         return None, {}, []
-    meta, extra, lines = load_checkpoint(Path(ckpt.latest()), R.all_params(), [opt], CKPT_FORMAT, digest)
+    meta, extra, lines = load_checkpoint(Path(folder), R.all_params(), [opt], CKPT_FORMAT, digest)
     R.step, R.phase, R.wall = int(meta["step"]), int(meta["phase"]), float(meta["wall_s"])
     results = meta.get("results", {})
     R.gen.set_state(extra["rng"])
@@ -538,13 +681,17 @@ def write_model_set(out: Path, R: Refiner, results: dict) -> None:
     shared one, ``deferred_mlp.safetensors`` / ``.json`` and ``modelset.json``."""
     blocks_dir = out / "blocks"
     blocks_dir.mkdir(exist_ok=True)
+    ids = sorted(b.id for b in R.part.blocks)
     shared = None
     if R.mlp is not None:
-        write_mlp(out, R.mlp, {"stage": STAGE, "blocks": sorted(R.models)})
+        if R.group.lead:
+            write_mlp(out, R.mlp, {"stage": STAGE, "blocks": ids})
         shared = {"inputs": 34, "hidden": [R.mlp.layers[i].out_features for i in range(len(R.mlp.layers) - 1)],
                   "outputs": 3, "activation": "relu, sigmoid output", "view_encoding_degree": 4, "shared": True,
                   "source": "refine: the model set's deferred_mlp.json"}
     for b in R.part.blocks:
+        if b.id not in R.models:
+            continue  # another worker's
         m = R.models[b.id]
         if R.mlp is not None:
             m.cfg = dataclasses.replace(m.cfg, deferred_hidden=R.mlp.layers[0].out_features)
@@ -553,13 +700,13 @@ def write_model_set(out: Path, R: Refiner, results: dict) -> None:
         line = {"event": "refined", "block": b.id, "wall_s": round(R.wall, 3), "step": R.step}
         write_submodel(blocks_dir / b.id, m, b, stage=STAGE, stage_version=VERSION,
                        metrics={"refine": results["after"], "before": src.get("metrics")},
-                       recipe=to_dict(R.recipe), base=src,
+                       recipe=key_dict(R.recipe), base=src,
                        extra={**partition_keys(b), "deferred_mlp": shared,
                               "refined_from": {"stage": src.get("stage"), "metrics": src.get("metrics")}},
                        log_lines=[line])
-    write_json(out / "modelset.json", {"format": MODEL_SET_FORMAT, "blocks": sorted(R.models),
-                                       "levels": R.levels, "shared_mlp": R.mlp is not None,
-                                       "recipe": to_dict(R.recipe)})
+    if R.group.lead:
+        write_json(out / "modelset.json", {"format": MODEL_SET_FORMAT, "blocks": ids, "levels": R.levels,
+                                           "shared_mlp": R.mlp is not None, "recipe": key_dict(R.recipe)})
 
 
 @torch.no_grad()

@@ -11,7 +11,7 @@ import uuid
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from orchestrator.hashing import is_digest
+from orchestrator.hashing import hash_struct, is_digest
 from orchestrator.store.backends import json_bytes, timestamp
 from orchestrator.store.errors import Fenced, StoreError
 
@@ -104,16 +104,35 @@ class StoreCheckpointer:
 
     def latest(self) -> Path | None:
         for step, _, name in reversed(self._visible()):
-            rel = f"{self._dir}/{name}"
-            try:
-                tree = json.loads(self.store.backend.read_bytes(rel))["tree"]
-                return self.store.materialize(tree)
-            except FileNotFoundError:
-                continue
-            except (StoreError, ValueError, KeyError, TypeError) as e:
-                log.warning("checkpoint %s step %d unusable (%s); trying the previous one",
-                            self.key, step, e)
+            found = self._open(step, name)
+            if found is not None:
+                return found
+            log.warning("checkpoint %s step %d unusable; trying the previous one", self.key, step)
         return None
+
+    def at(self, step: int) -> Path | None:
+        """The checkpoint of ``step`` (the newest epoch's that is readable), or None."""
+        for st, _, name in reversed(self._visible()):
+            if st == step and (found := self._open(st, name)) is not None:
+                return found
+        return None
+
+    def _open(self, step: int, name: str) -> Path | None:
+        """The tree of pointer ``name`` materialized, or None if it is missing or corrupt."""
+        try:
+            tree = json.loads(self.store.backend.read_bytes(f"{self._dir}/{name}"))["tree"]
+            return self.store.materialize(tree)
+        except FileNotFoundError:
+            return None
+        except (StoreError, ValueError, KeyError, TypeError) as e:
+            log.warning("checkpoint %s step %d: %s", self.key, step, e)
+            return None
+
+    def part(self, name: str) -> "StoreCheckpointer":
+        """A claimed checkpointer of its own for one worker of a group (``workers.common``'s
+        ``Checkpointer.part``): key ``hash_struct(["CheckpointPart", key, name])``, so each worker's
+        retries fence its own earlier attempts, as the stage's do."""
+        return StoreCheckpointer(self.store, hash_struct(["CheckpointPart", self.key, name]), self.keep, claim=True)
 
 
 class CheckpointsMixin:

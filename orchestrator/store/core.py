@@ -93,6 +93,11 @@ class Store(ObjectsMixin, RecordsMixin, CheckpointsMixin, GcMixin):
         return self._host
 
     # ---------------------------------------------------------------- placement
+    def scratch_dir(self) -> Path | None:
+        """A folder for a stage's work beside the store (its ``tmp/``) when the store is a local
+        path, else None: on a shared file system, what a stage writes there every node sees."""
+        return Path(self._io.root) / "tmp" if self.protocol == "local" else None
+
     def is_node_local(self) -> bool:
         """True when other nodes cannot see this store (local non-network path, memory://)."""
         if self.shared:
