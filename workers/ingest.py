@@ -77,8 +77,10 @@ from typing import Any, Literal
 
 import numpy as np
 
-import OpenImageIO as oiio  # noqa: I001  (OpenImageIO must be imported before pycolmap)
-import pycolmap
+# OpenImageIO must be imported before pycolmap (the other order breaks PNG I/O). pycolmap is
+# imported where a COLMAP model is read, not here: every training stage imports this module for the
+# scene, and pycolmap's glog handler would turn a worker's normal SIGTERM into a stack trace.
+import OpenImageIO as oiio
 
 from workers.common import (BadInput, Checkpointer, add_recipe_args, check_inputs, cli_result, describe, doc,
                             load_recipe, read_json, staged, to_dict, write_json)
@@ -394,6 +396,8 @@ class _Corrupt(Exception):
 @functools.cache
 def _num_params(model_id: int) -> int:
     """Parameter count of a COLMAP camera model id (pycolmap's table, so new models are known)."""
+    import pycolmap
+
     if model_id >= 0:  # -1 is pycolmap's INVALID
         with contextlib.suppress(ValueError, TypeError, RuntimeError):
             model = pycolmap.CameraModelId(model_id)
@@ -500,6 +504,8 @@ def _scan_text_nonfinite(model_dir: Path) -> str | None:
 
 
 def _read_colmap(source: Path, model_dir: Path, recipe: Recipe) -> _Raw:
+    import pycolmap
+
     ext = "bin" if (model_dir / "images.bin").is_file() else "txt"
     if ext == "bin":
         _check_colmap_binary(model_dir)

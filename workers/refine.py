@@ -503,15 +503,20 @@ def run_group(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpoi
 
     check_models(Partition.load(inputs["partition"]), inputs)
     res = GroupResources.from_env()
-    (log or (lambda s: print(s, file=sys.stderr, flush=True)))(
-        f"refine: {recipe.workers} workers ({res.num_cpus:g} CPU, {res.num_gpus:g} GPU each)")
+    log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+    log(f"refine: {recipe.workers} workers ({res.num_cpus:g} CPU, {res.num_gpus:g} GPU each)")
     # beside the output, where every worker can write (also across nodes when the group spreads)
     with tempfile.TemporaryDirectory(prefix=".refine-group-", dir=out.parent) as tmp:
         result = Path(tmp) / "result.json"
         config = {"recipe": to_dict(recipe), "inputs": {k: str(v) for k, v in inputs.items()}, "out": str(out),
                   "ckpt": ckpt, "result": str(result)}
         launch(group_main, config, recipe.workers, res, name=f"refine-{os.getpid()}-{time.time_ns()}")
-        return read_json(result, "refine result")
+        metrics = read_json(result, "refine result")
+    # the workers keep quiet (Ray would forward each line twice); their evaluations, said here
+    for tag, what in (("before", "before"), ("mlp_only", "after phase 1"), ("after", "after")):
+        if metrics.get(tag):
+            log(f"refine {what}: {metrics_line(dict(sorted(metrics[tag].items())))}")
+    return metrics
 
 
 def group_main(config: dict) -> None:
@@ -520,8 +525,7 @@ def group_main(config: dict) -> None:
     g = Group.current()
     recipe = parse(Recipe, config["recipe"], "refine")
     inputs = {k: Path(v) for k, v in config["inputs"].items()}
-    log = (lambda s: print(s, file=sys.stderr, flush=True)) if g.lead else (lambda s: None)
-    result = refine(recipe, inputs, Path(config["out"]), config["ckpt"], log, g, threads)
+    result = refine(recipe, inputs, Path(config["out"]), config["ckpt"], lambda s: None, g, threads)
     if g.lead:
         write_json(Path(config["result"]), result)
 
