@@ -106,6 +106,12 @@ CKPT_SHARD_BYTES = 2**30     # workers.submodel.CKPT_SHARD_BYTES: lod_distill's 
                              # gather their state on the host one shard at a time
 SETUP_RAYS_PER_S = 4.0e6     # a stage's training pixels gathered from the decoded photos into its cache
                              # (workers.rays.PixelRays): refine's 1.2M on toycity in 0.3 s
+TRAIN_STEP_FACTOR = 1.5      # a train_block step on CPU against its field samples' cost alone (the
+                             # occupancy grid's updates, the sparsity and depth losses, Adam over every
+                             # table entry): 1.34 on bench_scale's 100 steps, 1.6-1.8 on the demo's 900
+                             # (AMD EPYC, two blocks at once on two cores)
+EVAL_METRIC_S_PER_PIXEL = 1.9e-5  # train_block's held-out scores per view pixel (LPIPS and SSIM besides
+                             # the render): 11.7 s for 2 views at 640x480 beyond their rendering
 TRAIN_SETUP_S = 2.0          # train_block's set-up besides its pixels (sparse depth targets, eval
                              # views, the geometry prior, the model): 0.9-2.8 s on toycity's blocks
 LOD_SETUP_S = 5.0            # lod_distill's (the children loaded and frozen, the prior, the target
@@ -418,10 +424,10 @@ def train_cost(r, res, n_rays: float, n_eval_views: int, width: int, height: int
     work = state + act + transient + occ
     dev = _dev(work, u.gpu)
     host = rays + 12.0 * P + HOST_RUNTIME_GB * GB + (0.0 if u.gpu else work)
-    train_s = r.steps * r.rays_per_batch * u.ray_fb()
+    train_s = r.steps * r.rays_per_batch * u.ray_fb() * (1.0 if u.gpu else TRAIN_STEP_FACTOR)
     n_evals = (r.steps // r.eval_every if r.eval_every else 0) + 1
     views = min(n_eval_views, r.eval_max_views) if r.eval_max_views else n_eval_views
-    eval_s = n_evals * views * width * height * EVAL_PIXELS_FRACTION * u.ray_fwd()
+    eval_s = n_evals * views * width * height * (EVAL_PIXELS_FRACTION * u.ray_fwd() + EVAL_METRIC_S_PER_PIXEL)
     n_ckpt = r.steps // r.ckpt_every if r.ckpt_every else 0
     ckpt_bytes = 12.0 * P + occ
     ckpt_s = n_ckpt * ckpt_bytes / STORE_BYTES_PER_S
@@ -766,8 +772,11 @@ def _stage_costs(tasks: list[Task], res, notes_by_stage: dict[str, Any]) -> tupl
                                 max(t.gpu_gb for t in ts), max(t.seconds for t in ts), _note(notes_by_stage.get(st, ""))))
         s = stages[-1]
         if s.gpu_gb > GPU_MEMORY_GB:
+            over = sorted({t.name.split("[")[1][:2] for t in ts if t.gpu_gb > GPU_MEMORY_GB and "[" in t.name})
+            which = (f" (levels {', '.join(over)}: their frozen children would have to stream from the store)"
+                     if st == planmod.LOD_DISTILL and over else "")
             warnings.append(f"{st}: predicted {s.gpu_gb:.0f} GB of GPU memory per task exceeds one "
-                            f"{GPU_MEMORY_GB:.0f} GB GPU")
+                            f"{GPU_MEMORY_GB:.0f} GB GPU{which}")
         if rs.memory_gb and s.host_gb > rs.memory_gb * GIB / GB:
             warnings.append(f"{st}: predicted {s.host_gb:.0f} GB of host memory per task exceeds "
                             f"resources.{st}.memory_gb {rs.memory_gb:g}")

@@ -277,7 +277,8 @@ class Driver:
             "outputs": r.digest, "inputs": sorted(d.split("/")[0] for d in self._inputs(r).values()), "wall_s": round(r.wall_s, 3), "attempts": r.attempts,
             "metrics": r.metrics, "error": r.error, "node_id": r.node_id,
             **({"live": r.live} if r.live else {}),
-            **({"needs": monitor.needs(r.node.resources)} if r.state is State.RUNNING else {}),
+            **({"needs": monitor.needs(r.node.resources, getattr(r.node.recipe, "workers", 1))}
+               if r.state is State.RUNNING else {}),
             **({"usage": r.usage} if r.usage else {}),
             **({"started": r.started, "ended": r.ended} if r.ended is not None else {})}
             for name, r in self.runs.items()})

@@ -186,16 +186,16 @@ def watch_log(path: Path, node: str, every_s: float = 1.0, sink=None, initial: d
         thread.join(timeout=5)
 
 
-def needs(res) -> str:
-    """What a node's task asks Ray for (``plan.Resources``), as the live view says it:
-    ``needs(Resources(num_cpus=1))`` -> ``"1 CPU"``; with ``num_gpus=1, memory_gb=8`` ->
-    ``"1 CPU, 1 GPU, 8 GiB"``."""
+def needs(res, workers: int = 1) -> str:
+    """What a node's task asks Ray for (``plan.Resources``; a group stage's ``workers`` each ask
+    for them), as the live view says it: ``needs(Resources(num_cpus=1))`` -> ``"1 CPU"``; with
+    ``num_gpus=1, memory_gb=8`` -> ``"1 CPU, 1 GPU, 8 GiB"``; 2 workers of 1 CPU -> ``"2 x 1 CPU"``."""
     parts = [f"{res.num_cpus:g} CPU"]
     if res.num_gpus:
         parts.append(f"{res.num_gpus:g} GPU")
     if res.memory_gb:
         parts.append(f"{res.memory_gb:g} GiB")
-    return ", ".join(parts)
+    return (f"{workers} x " if workers > 1 else "") + ", ".join(parts)
 
 
 def _seconds(s: float) -> str:

@@ -62,6 +62,7 @@ def test_latest_keeps_the_live_fields_and_refines_psnr_name():
 def test_activity_says_waiting_until_the_task_starts_then_its_progress():
     assert monitor.needs(Resources(num_cpus=1)) == "1 CPU"
     assert monitor.needs(Resources(num_cpus=2, num_gpus=1, memory_gb=8)) == "2 CPU, 1 GPU, 8 GiB"
+    assert monitor.needs(Resources(num_cpus=1), workers=2) == "2 x 1 CPU"  # a refine group
     assert monitor.activity("running", {}, "1 CPU") == "waiting (needs 1 CPU)"
     live = {"started": 100.0, "step": 120, "steps": 600, "rays_per_s": 8800.4, "psnr": 21.3449, "eta_s": 380.06}
     assert monitor.activity("running", live, "1 CPU", now=195.2) == (
