@@ -74,10 +74,10 @@ def run_once(cfg_path: Path, scene: Path, part: Path, models: dict[str, Path], w
 
 
 def table(rows: list[dict], name: str, seconds: float) -> str:
-    out = [SECTION, "", f"Measured by `python bench/bench_refine_group.py configs/{name}.yaml` in {seconds:.0f} s ({cpu_model()}, "
-           "); the refine stage's inputs of the newest succeeded {name} run, its recipe, each worker count "
-           "in a fresh process (`python -m workers.refine --set workers=N`; N > 1 starts a local Ray and a Ray Train "
-           "group of N one-thread workers, N = 1 uses every core).", "",
+    out = [SECTION, "", f"Measured by `python bench/bench_refine_group.py configs/{name}.yaml` in {seconds:.0f} s "
+           f"({cpu_model()}); the refine stage's inputs of the newest succeeded {name} run, its recipe, each "
+           "worker count in a fresh process (`python -m workers.refine --set workers=N`; N > 1 starts a local "
+           "Ray and a Ray Train group of N one-thread workers, N = 1 uses every core).", "",
            "| workers | wall s | s per joint step | peak RSS per worker GB | exchanged per step MB | PSNR after | "
            "seam PSNR after | blocks per worker |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:

@@ -51,6 +51,7 @@ from dataclasses import dataclass, field
 from typing import Any, Iterable
 
 from orchestrator import plan as planmod
+from workers.common import workers_of
 
 GB = 1e9
 GIB = 2.0**30
@@ -126,11 +127,13 @@ EVAL_VIEW_BYTES_PER_PIXEL = 280.0  # lod_distill's and refine's held-out views i
                              # lod_distill's 6 views at 640x480 over 160x120, +0.2 GB for refine's 2
 MLP_RAY_S = 3.2e-6           # refine's phase 1, per ray of a step: the shared MLP alone on cached blends
                              # (toycity: 1000 steps of 4096 in 13 s)
-GROUP_START_S = 20.0         # a refine group's start: Ray Train's controller, worker actors, gloo/NCCL
-                             # process group (toycity, 2 CPU workers: to be measured in bench_refine_group)
+GROUP_START_S = 18.0         # a refine group's start: Ray Train's controller, worker actors, gloo/NCCL
+                             # process group, the workers' imports (tests/configs/tiny.yaml with 2 CPU
+                             # workers: the refine task took 17.5-22 s, its 8 steps and evaluations < 3 s)
 DECODE_PIXELS_PER_S = 30e6   # decode, validate and hash per core (ingest at 640x480: 16.6 MP in 0.7 s)
-INGEST_S_PER_IMAGE = 0.003   # ingest's fixed cost per image (toycity's 54 at 160x120: 0.2 s)
+INGEST_S_PER_IMAGE = 0.005   # ingest's fixed cost per image (toycity's 54 at 160x120: 0.2-0.3 s)
 IMAGE_BYTES_PER_PIXEL = 1.5  # compressed photo bytes per pixel (8-bit RGB at ~2:1)
+PARTITION_FIXED_S = 0.15     # partition: the scene and its sparse points loaded, the partition written
 PARTITION_BOX_S = 0.45e-3    # partition: one block prism's pixel runs in one camera, fixed part, and
 PARTITION_ROW_S = 1.0e-6     # per image row (outline, band tests); one core, measured on toycity's
                              # prisms at 160x120 .. 5120x3840: 0.58, 0.83, 2.48, 4.28 ms per prism
@@ -149,13 +152,22 @@ VIEW_PIXELS_PER_BLOCK_RAY = 2.0
 COARSE_SURFACE_FACTOR = 2.0       # per level of detail: a coarse block's occupancy renders meet about twice
                                   # the alive samples of a level finer, at the same lattice (toycity L1_0_0:
                                   # 1.80M alive voxels, 30.9M samples; its children 0.71-1.03M, 7.9-12.1M)
-BAKE_WORKING_GB = 1.0             # bake's working set besides the field and the atlases, not itemized yet
-                                  # (float64 field values on the lattice, the occupancy renders): the
-                                  # demo's level-0 bakes peak at 1.5-1.7 GB, its coarse one at 3.0 GB
-OCCUPANCY_RAY_FACTOR = 0.25       # bake's occupancy ray against a rendered ray (``ray_fwd``): density
-                                  # only, at the model's occupied samples (toycity's fresh-clone run of
-                                  # 2026-12-21, AMD EPYC, two bakes at a time: 14-19 s for 806k rays on
-                                  # level 0, 37 s on level 1; the model's 59 s before this factor)
+BAKE_WORKING_GB = 1.4             # bake's working set besides the field and the atlases, not itemized yet
+                                  # (float64 field values on the lattice, the occupancy renders): bakes
+                                  # peak at 1.5-2.2 GB at 160x120 (the coarse one at 1.7; 3.0 before the
+                                  # occupancy pass kept its alive voxels as bits)
+BAKE_EVAL_BYTES_PER_PIXEL = 780.0 # and per pixel of its held-out views (the baked and the trained renders,
+                                  # float64 rays): +0.35-0.5 GB from 160x120 to 640x480 (2 views)
+OCCUPANCY_RAY_FACTOR = 0.37       # bake's occupancy ray against a rendered ray (``ray_fwd``): density
+                                  # only, at the model's occupied samples (AMD EPYC, two bakes at a time,
+                                  # 806k rays on level 0: 14-25 s on the demo's trained fields, 25-37 s on
+                                  # bench_scale's 100-step ones; level 1: 37-46 s; the model's 59 s and
+                                  # 118 s without this factor; 992k rays at 640x480: 26-57 s, 63 s)
+BAKE_EVAL_S_PER_PIXEL = 6.2e-4    # bake's held-out pair on CPU (the baked block through the reference
+                                  # renderer and the trained field), per view pixel the block covers:
+                                  # 0.42-0.82 ms on bench_scale's blocks at 160x120 and 640x480
+BAKE_EVAL_COVER = 0.4             # the share of a held-out view's pixels a level-0 block covers (bench_scale
+                                  # at 640x480: 117k-298k of 614k), 4^L times that on level L, at most all
 FLOOR_S_PER_SAMPLE = 4e-6         # the floor's straight-down render of the baked block, per sample
                                   # (2.1-7.3 us on the demo and town blocks, AMD EPYC, 2 cores shared)
 PACKAGE_FIXED_S = 6.0             # package: manifest, schema check, copying the baked folders
@@ -455,7 +467,10 @@ def distill_cost(cfg, res, block: BlockLoad, n_children: int, n_eval_views: int 
     ckpt_s = n_ckpt * 12.0 * P / STORE_BYTES_PER_S
     views = min(n_eval_views, lr.eval_max_views) if lr.eval_max_views else n_eval_views
     n_evals = 2 + ((lr.steps - 1) // lr.eval_every if lr.eval_every else 0)
-    eval_s = (n_evals + 1) * views * width * height * (1.0 + LOD_VIEW_AREA) * u.ray_fwd()  # +1: the children
+    # the student is a coarse block (COARSE_SURFACE_FACTOR times the samples per ray of a level finer);
+    # the children are evaluated once, as a cut of about teacher_rays blocks per ray
+    surf = COARSE_SURFACE_FACTOR ** max(1, block.level)
+    eval_s = (n_evals * surf + teacher_rays) * views * width * height * (1.0 + LOD_VIEW_AREA) * u.ray_fwd()
     setup_s = LOD_SETUP_S + block.n_rays / SETUP_RAYS_PER_S + n_children * 4.0 * P / STORE_BYTES_PER_S
     act = (lr.rays_per_batch * u.kept + pts) * activation_bytes_per_sample(r) * ALLOCATOR_FACTOR
     pool = min(lr.target_pool, block.n_rays) * 44.0  # cached targets: rgb, diffuse, features, opacity
@@ -541,14 +556,19 @@ def bake_cost(cfg, res, block: BlockLoad, width: int = 0, height: int = 0) -> di
     view_px = block.n_cameras * width * height if block.n_cameras else VIEW_PIXELS_PER_BLOCK_RAY * block.n_rays
     occ_s = min(br.occupancy_max_rays, view_px) * u.ray_fwd() * OCCUPANCY_RAY_FACTOR * surf
     field_s = points * u.s / 3.0
-    eval_s = br.eval_max_views * 2 * width * height * br.eval_scale ** 2 * u.ray_fwd()
+    eval_px = br.eval_max_views * width * height * br.eval_scale ** 2
+    if u.gpu:  # not measured on a GPU yet: two rendered rays per pixel
+        eval_s = eval_px * 2 * u.ray_fwd()
+    else:
+        eval_s = eval_px * min(1.0, BAKE_EVAL_COVER * 4 ** block.level) * BAKE_EVAL_S_PER_PIXEL
     floor_s = (br.floor_resolution ** 2 * (br.floor_depth + br.floor_slab) * br.step_mult * FLOOR_S_PER_SAMPLE
                if br.floor else 0.0)
     P = n_parameters(r)
     batch = br.batch * activation_bytes_per_sample(r) / 3.0
     return {"seconds": occ_s + field_s + eval_s + floor_s + 4.0 * P / STORE_BYTES_PER_S,
             "device_bytes": _dev(4.0 * P + batch, u.gpu) if u.gpu else 0.0,
-            "host_bytes": (HOST_RUNTIME_GB + BAKE_WORKING_GB * surf) * GB + 4.0 * P + S**3 * mb * 8 * 1.3
+            "host_bytes": (HOST_RUNTIME_GB + BAKE_WORKING_GB) * GB + eval_px * BAKE_EVAL_BYTES_PER_PIXEL
+            + 4.0 * P + S**3 * mb * 8 * 1.3
             + 3 * T**2 * 8 + (T or S) ** 3 / 8,  # the last: the alive voxels' bit set
             "macroblock_fraction": mb, "points": points}
 
@@ -646,7 +666,7 @@ def _task(wl: _Workload, node) -> Task:
     # on a CPU cluster, every model stage takes one worker slot (resources.train_block's CPUs)
     slots = rs.num_gpus if rs.num_gpus > 0 else (1.0 if wl.device == "cpu" and st not in CPU_STAGES else 0.0)
     # a group stage holds all its workers' slots at once (a gang)
-    workers = max(1, int(getattr(node.recipe, "workers", 1)))
+    workers = workers_of(node.recipe)
     return Task(node.name, st, secs, slots * workers, deps, host / GB, dev / GB, gang=workers > 1 and slots > 0)
 
 
@@ -675,7 +695,8 @@ def _partition_cost(wl: _Workload, node) -> tuple[float, float, float]:
     n_l0 = sum(1 for b in wl.blocks if b.level == 0)
     per_box = PARTITION_BOX_S + wl.h * PARTITION_ROW_S
     cpus = max(1, int(node.resources.num_cpus))
-    secs = wl.n_img * (len(wl.blocks) + n_l0) * per_box / cpus + wl.n_img * len(wl.blocks) * wl.h * 12 / STORE_BYTES_PER_S
+    secs = (PARTITION_FIXED_S + wl.n_img * (len(wl.blocks) + n_l0) * per_box / cpus
+            + wl.n_img * len(wl.blocks) * wl.h * 12 / STORE_BYTES_PER_S)
     host = HOST_RUNTIME_GB * GB + wl.n_img * len(wl.blocks) * wl.h * 12  # the runs, all in memory
     wl.notes_by_stage[node.stage] = (f"{wl.n_img} cameras x {len(wl.blocks)} block prisms (+{n_l0} cells), "
                                      f"pixel runs per row at {per_box * 1e3:.1f} ms a prism; {cpus} CPU(s)")

@@ -27,8 +27,7 @@ from orchestrator.hashing import hash_struct, stage_key
 from orchestrator.plan import Node, Plan, source_of
 from orchestrator.store import Fenced, Store, StoreError, hash_tree
 from orchestrator.usage import PeakMemory
-from workers.common import BadInput, key_dict, parse, to_dict
-from workers.group import PEAK_KEY, GroupResources
+from workers.common import PEAK_KEY, BadInput, GroupResources, key_dict, parse, to_dict, workers_of
 
 
 class State(str, enum.Enum):
@@ -123,7 +122,7 @@ def execute(store_url: str, stage_name: str, recipe: dict, inputs: dict[str, str
     for k, ref in inputs.items():
         digest, _, sub = ref.partition("/")
         folders[k] = store.materialize(digest) / sub if sub else store.materialize(digest)
-    group = GroupResources.from_env() if getattr(rec, "workers", 1) > 1 else None
+    group = GroupResources.from_env() if workers_of(rec) > 1 else None
     work = Path(tempfile.mkdtemp(prefix=f"cityweb-{stage_name}-",
                                  dir=store.scratch_dir() if group is not None and group.spread else None))
     out = work / "out"
@@ -277,7 +276,7 @@ class Driver:
             "outputs": r.digest, "inputs": sorted(d.split("/")[0] for d in self._inputs(r).values()), "wall_s": round(r.wall_s, 3), "attempts": r.attempts,
             "metrics": r.metrics, "error": r.error, "node_id": r.node_id,
             **({"live": r.live} if r.live else {}),
-            **({"needs": monitor.needs(r.node.resources, getattr(r.node.recipe, "workers", 1))}
+            **({"needs": monitor.needs(r.node.resources, workers_of(r.node.recipe))}
                if r.state is State.RUNNING else {}),
             **({"usage": r.usage} if r.usage else {}),
             **({"started": r.started, "ended": r.ended} if r.ended is not None else {})}
@@ -349,10 +348,10 @@ class Driver:
                     runtime_env={"env_vars": env})
         if res.memory_gb:
             opts["memory"] = int(res.memory_gb * 2**30)
-        if getattr(r.node.recipe, "workers", 1) > 1:
-            # a group stage: the task only waits for its Ray Train workers, which take the resources
-            # its workers may spread over nodes only if they all see the store's folders (execute
-            # then works under the store's root, where the inputs are materialized too)
+        if workers_of(r.node.recipe) > 1:
+            # a group stage: the task only waits for its Ray Train workers, which take the resources;
+            # they may spread over nodes only if all of them see the store's folders (execute then
+            # works under the store's root, where the inputs are materialized too)
             spread = self.store.protocol == "local" and not self.store.is_node_local()
             env[GroupResources.ENV] = GroupResources(res.num_cpus, res.num_gpus, res.memory_gb,
                                                      res.max_retries, spread).to_env()

@@ -9,7 +9,9 @@ say where each attempt ran). Then:
    cannot pick a node): Ray retries the lost tasks on the head, they resume from their last
    checkpoint in the store (at most ``ckpt_every`` steps lost), and the run succeeds;
 2. the driver dies mid-run (SIGKILL, during the bakes of a changed bake recipe): the rerun finds
-   every node that had finished in the store and recomputes only the rest.
+   every node that had finished in the store and recomputes only the rest;
+3. one worker of a two-worker joint refinement (Ray Train) dies (SIGKILL of its process): Ray Train
+   restarts the group, which resumes from the newest step both workers saved in the store.
 """
 
 from __future__ import annotations
@@ -329,7 +331,7 @@ def test_lost_refine_worker_resumes_the_group(cluster, workdir):
     and the run succeeds."""
     from orchestrator.hashing import hash_struct
 
-    cfg = fault_config(workdir, "faults-g.yaml", refine={"workers": 2, "steps": 3000, "ckpt_every": 25})
+    cfg = fault_config(workdir, "faults-g.yaml", refine={"workers": 2, "steps": 1000, "ckpt_every": 25})
     store = Store(workdir / "store")
     log = workdir / "run3.log"
     proc = driver(cluster, cfg, log)
@@ -355,7 +357,7 @@ def test_lost_refine_worker_resumes_the_group(cluster, workdir):
     rec = latest_run(store)
     node = rec["nodes"]["refine"]
     assert rec["state"] == "succeeded" and node["state"] == "done"
-    assert node["metrics"]["workers"] == 2 and node["metrics"]["steps"] == 3000
+    assert node["metrics"]["workers"] == 2 and node["metrics"]["steps"] == 1000
     lines = [json.loads(x) for x in (store.materialize(node["outputs"]) / "log.jsonl").read_text().splitlines()]
     resumed = [x["from_step"] for x in lines if x.get("event") == "resumed"]
     assert resumed and resumed[-1] >= min(steps), (resumed, steps)

@@ -180,6 +180,20 @@ def test_job_submit_on_loopback_cluster(tmp_path, loopback_cluster):
     job = submit("cityweb-test", "--store", str(project / "configs" / ".store"))
     assert job.returncode == 0, (job.stdout + job.stderr)[-4000:]
     assert "succeeded" in job.stdout
+    # A per-block custom metric reaches the node's Prometheus endpoint, under whichever name the
+    # installed exporter gives it (orchestrator.monitor.Metric.exported, docs/metrics.md);
+    # read at once, while the exporter still holds the job's gauges (a slow suite once lost them).
+    from orchestrator import monitor
+
+    node = "train_block[L0_0_0]"
+    deadline = time.time() + 90
+    psnr: list[float] = []
+    while time.time() < deadline and not psnr:
+        psnr = monitor.scrape(_get(c["metrics"], c["token"]), monitor.PSNR, node=node)
+        if not psnr:
+            time.sleep(3)
+    assert psnr, f"per-block PSNR metric not exported under any of {monitor.PSNR.exported()}"
+    assert psnr[0] > 0
     assert (project / "configs" / "scenes" / "tiny" / "manifest.json").is_file()
     # Artifacts are in the store: every node has an action whose outputs verify.
     from orchestrator.store import Store
@@ -198,19 +212,6 @@ def test_job_submit_on_loopback_cluster(tmp_path, loopback_cluster):
                for j in jobs)
     with pytest.raises(urllib.error.HTTPError):
         urllib.request.urlopen(f"{c['dashboard']}/api/jobs/", timeout=10)
-    # A per-block custom metric reaches the node's Prometheus endpoint, under whichever name the
-    # installed exporter gives it (orchestrator.monitor.Metric.exported, docs/metrics.md).
-    from orchestrator import monitor
-
-    node = "train_block[L0_0_0]"
-    deadline = time.time() + 90
-    psnr: list[float] = []
-    while time.time() < deadline and not psnr:
-        psnr = monitor.scrape(_get(c["metrics"], c["token"]), monitor.PSNR, node=node)
-        if not psnr:
-            time.sleep(3)
-    assert psnr, f"per-block PSNR metric not exported under any of {monitor.PSNR.exported()}"
-    assert psnr[0] > 0
     # The run record keeps the same final values, whatever the exporter did with them.
     live = runs[0]["nodes"][node]["live"]
     assert live["psnr"] == pytest.approx(psnr[0]) and live["step"] > 0

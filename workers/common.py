@@ -531,3 +531,44 @@ class FolderCheckpointer:
         old = sorted(p for p in self.root.iterdir() if p.name.startswith("step_"))[:-self.keep]
         for p in old:
             shutil.rmtree(p, ignore_errors=True)
+
+
+# ------------------------------------------------------------------ stages that run on a group
+
+
+PEAK_KEY = "worker_peak_rss_gb"  # a group stage's metric: the largest peak RSS of its workers (GB)
+
+
+def workers_of(recipe) -> int:
+    """The group size a stage's recipe asks for: its ``workers`` field, 1 for a stage without one."""
+    return max(1, int(getattr(recipe, "workers", 1)))
+
+
+@dataclasses.dataclass(frozen=True)
+class GroupResources:
+    """What each worker of a group asks Ray for, how often the group may restart, and whether its
+    workers may sit on several nodes (``spread``: only when the stage's input and output folders are
+    on a file system every node sees; otherwise the group is packed onto one node)."""
+
+    num_cpus: float = 1.0
+    num_gpus: float = 0.0
+    memory_gb: float = 0.0
+    max_failures: int = 2
+    spread: bool = False
+
+    ENV = "CITYWEB_GROUP"
+
+    def to_env(self) -> str:
+        return json.dumps({"num_cpus": self.num_cpus, "num_gpus": self.num_gpus, "memory_gb": self.memory_gb,
+                           "max_failures": self.max_failures, "spread": self.spread})
+
+    @classmethod
+    def from_env(cls) -> "GroupResources":
+        """From ``$CITYWEB_GROUP`` (set by the orchestrator from ``resources.<stage>``); standalone:
+        one CPU per worker, one GPU each when CUDA is present."""
+        raw = os.environ.get(cls.ENV)
+        if raw:
+            return cls(**json.loads(raw))
+        import torch
+
+        return cls(num_gpus=1.0 if torch.cuda.is_available() else 0.0)

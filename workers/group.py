@@ -11,14 +11,14 @@ block) are exchanged, and every worker blends the whole cut and runs the shared 
   whose backward is exact without communication: every worker computes the same loss from the same
   gathered renders, so the gradient it holds for its own blocks' renders is the single-process one.
 - :func:`launch`: run a function on N workers with Ray Train's ``TorchTrainer`` (gloo on CPU,
-  NCCL on CUDA), restarted whole by its failure config when a worker dies.
+  NCCL on CUDA), restarted whole by its failure config when a worker dies, with the per-worker
+  resources the orchestrator passes (``workers.common.GroupResources``).
 
 A group of one worker is the plain process (:meth:`Group.single`): no torch.distributed at all.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import resource
 import tempfile
@@ -27,9 +27,9 @@ from typing import Any, Callable, Sequence
 
 import torch
 
-__all__ = ["assign", "Group", "launch", "GroupResources", "peak_rss_gb", "PEAK_KEY"]
+from workers.common import GroupResources
 
-PEAK_KEY = "worker_peak_rss_gb"  # a group stage's metric: the largest peak RSS of its workers (GB)
+__all__ = ["assign", "Group", "launch", "peak_rss_gb"]
 
 
 def assign(loads: Sequence[float], n_workers: int) -> list[int]:
@@ -167,39 +167,15 @@ class Group:
             dist.broadcast(t.data, src)
 
 
-@dataclass(frozen=True)
-class GroupResources:
-    """What each worker of a group asks Ray for, how often the group may restart, and whether its
-    workers may sit on several nodes (``spread``: only when the stage's input and output folders are
-    on a file system every node sees; otherwise the group is packed onto one node)."""
-
-    num_cpus: float = 1.0
-    num_gpus: float = 0.0
-    memory_gb: float = 0.0
-    max_failures: int = 2
-    spread: bool = False
-
-    ENV = "CITYWEB_GROUP"
-
-    def to_env(self) -> str:
-        return json.dumps({"num_cpus": self.num_cpus, "num_gpus": self.num_gpus, "memory_gb": self.memory_gb,
-                           "max_failures": self.max_failures, "spread": self.spread})
-
-    @classmethod
-    def from_env(cls) -> "GroupResources":
-        """From ``$CITYWEB_GROUP`` (set by the orchestrator from ``resources.<stage>``); standalone:
-        one CPU per worker, one GPU each when CUDA is present."""
-        raw = os.environ.get(cls.ENV)
-        if raw:
-            return cls(**json.loads(raw))
-        return cls(num_gpus=1.0 if torch.cuda.is_available() else 0.0)
-
-
-def launch(fn: Callable[[dict], None], config: dict, workers: int, res: GroupResources, name: str) -> dict:
+def launch(fn: Callable[[dict], None], config: dict, workers: int, res: GroupResources, name: str) -> None:
     """Run ``fn(config)`` on ``workers`` Ray Train workers (``TorchTrainer``: gloo on CPU, NCCL on
-    CUDA; the process group is up when ``fn`` starts) and return the metrics its rank 0 reported
-    last (``ray.train.report``). A dead worker restarts the whole group, up to ``res.max_failures``
-    times; ``fn`` resumes from its checkpoints. Starts a local Ray when none is connected."""
+    CUDA; the process group is up when ``fn`` starts), ``res`` per worker; ``fn`` writes what it
+    returns (Ray Train v2 keeps only metrics attached to its own checkpoints). A dead worker
+    restarts the whole group, up to ``res.max_failures`` times, and ``fn`` resumes from its own
+    checkpoints; a group that still fails raises Ray Train's error. Starts a local Ray when none is
+    connected."""
+    import shutil
+
     import ray
     from ray.train import FailureConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchConfig, TorchTrainer
@@ -212,14 +188,18 @@ def launch(fn: Callable[[dict], None], config: dict, workers: int, res: GroupRes
         per_worker["GPU"] = res.num_gpus
     if res.memory_gb:
         per_worker["memory"] = int(res.memory_gb * 2**30)
-    trainer = TorchTrainer(
-        fn, train_loop_config=config,
-        torch_config=TorchConfig(backend="nccl" if res.num_gpus else "gloo"),
-        scaling_config=ScalingConfig(num_workers=workers, use_gpu=bool(res.num_gpus), resources_per_worker=per_worker,
-                                     placement_strategy="PACK" if res.spread else "STRICT_PACK"),
-        run_config=RunConfig(name=name, storage_path=tempfile.mkdtemp(prefix="cityweb-train-"),
-                             failure_config=FailureConfig(max_failures=res.max_failures)))
-    result = trainer.fit()
+    runs = tempfile.mkdtemp(prefix="cityweb-train-")  # Ray Train's run state: nothing of ours
+    try:
+        trainer = TorchTrainer(
+            fn, train_loop_config=config,
+            torch_config=TorchConfig(backend="nccl" if res.num_gpus else "gloo"),
+            scaling_config=ScalingConfig(num_workers=workers, use_gpu=bool(res.num_gpus),
+                                         resources_per_worker=per_worker,
+                                         placement_strategy="PACK" if res.spread else "STRICT_PACK"),
+            run_config=RunConfig(name=name, storage_path=runs,
+                                 failure_config=FailureConfig(max_failures=res.max_failures)))
+        result = trainer.fit()
+    finally:
+        shutil.rmtree(runs, ignore_errors=True)
     if result.error is not None:
         raise result.error
-    return dict(result.metrics or {})

@@ -74,10 +74,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
-                            describe, doc, empty_output, key_dict, load_recipe, metrics_line, need, parse, read_json,
-                            save_tensors, to_dict, write_json)
-from workers.group import PEAK_KEY, Group, GroupResources, assign, launch, peak_rss_gb
+from workers.common import (PEAK_KEY, BadInput, Checkpointer, FolderCheckpointer, GroupResources, add_recipe_args,
+                            check_inputs, cli_result, describe, doc, empty_output, key_dict, load_recipe, metrics_line,
+                            need, parse, read_json, save_tensors, to_dict, write_json)
+from workers.group import Group, assign, launch, peak_rss_gb
 from workers.rays import (BlockMasks, NearBounds, PixelRays, View, cache_pixels, check_cache, evaluate_cut, make_view,
                           viewer_scale, voxel_size, z_slab)
 from workers.submodel import (Heartbeat, Log, configure, freeze, inputs_digest, load_block_model, load_checkpoint,
