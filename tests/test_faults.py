@@ -331,7 +331,9 @@ def test_lost_refine_worker_resumes_the_group(cluster, workdir):
     and the run succeeds."""
     from orchestrator.hashing import hash_struct
 
-    cfg = fault_config(workdir, "faults-g.yaml", refine={"workers": 2, "steps": 1000, "ckpt_every": 25})
+    # half a CPU per worker: the group fits the head alone (the first test killed the second node)
+    cfg = fault_config(workdir, "faults-g.yaml", refine={"workers": 2, "steps": 1000, "ckpt_every": 25},
+                       resources={"refine": {"num_cpus": 0.5}})
     store = Store(workdir / "store")
     log = workdir / "run3.log"
     proc = driver(cluster, cfg, log)
