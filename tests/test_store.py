@@ -534,19 +534,16 @@ def test_checkpoint_fencing_stops_an_orphaned_attempt(store, tmp_path):
     y.check()
 
 
-def test_checkpointer_parts_at_and_pickling(store, tmp_path):
+def test_checkpointer_parts_and_at(store, tmp_path):
     """A group's workers (refine on Ray Train): each worker's part is a key of its own, claimed and
-    fenced on its own; ``at`` reads one step; the stage's checkpointer travels to the workers by
-    pickle (a Ray Train worker unpickles it, then opens its part)."""
-    import pickle
-
+    fenced on its own; ``at`` reads one step. (The stage's checkpointer reaching the workers through
+    Ray is tests/test_faults.py's refine test.)"""
     from orchestrator.hashing import hash_struct
     from orchestrator.store import Fenced
 
     key = key_of("refine[group]")
     stage = store.checkpointer(key, claim=True)
-    moved = pickle.loads(pickle.dumps(stage))
-    w0, w1 = moved.part("worker-0-of-2"), moved.part("worker-1-of-2")
+    w0, w1 = stage.part("worker-0-of-2"), stage.part("worker-1-of-2")
     assert w0.key == hash_struct(["CheckpointPart", key, "worker-0-of-2"]) and w0.key != w1.key != key
     for step in (2, 4):
         w0.save(step, make_folder(tmp_path / f"w0-{step}", {"s": b"w0 %d" % step}))
