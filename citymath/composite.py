@@ -59,7 +59,7 @@ from citymath.sampling import sample_rays
 from citymath.volrend import blend_blocks, render_blocks, weights_from_density
 
 __all__ = ["Placed", "world_to_local", "box_bounds", "owns", "block_samples", "BlockRenders", "render_each",
-           "mixture_residual", "blend", "composite", "first_sample_t", "crossing_order", "crossing_order_from_samples",
+           "mixture_residual", "blend", "composite", "first_sample_t", "blend_order",
            "geometric_order", "seam_mask", "inside_mask"]
 
 
@@ -194,18 +194,12 @@ def first_sample_t(ray: torch.Tensor, block: torch.Tensor, t: torch.Tensor, n_ra
     return first.view(n_rays, n_blocks)
 
 
-def crossing_order(first_t: torch.Tensor) -> torch.Tensor:
+def blend_order(first_t: torch.Tensor) -> torch.Tensor:
     """(n_rays, n_blocks) long from :func:`first_sample_t`: per ray the blocks sorted by the t of
     their first sample (ties by block index); blocks with no sample on the ray are padding (-1) at
     the end. First t [[2.0, inf, 1.0]] -> [[2, 0, -1]]."""
     srt, order = torch.sort(first_t, dim=1, stable=True)
     return torch.where(torch.isfinite(srt), order, torch.full_like(order, -1))
-
-
-def crossing_order_from_samples(ray: torch.Tensor, block: torch.Tensor, t: torch.Tensor, n_rays: int,
-                                n_blocks: int) -> torch.Tensor:
-    """:func:`crossing_order` of packed samples (``ray``, ``block``, ``t`` per sample)."""
-    return crossing_order(first_sample_t(ray, block, t, n_rays, n_blocks))
 
 
 def geometric_order(o: torch.Tensor, d: torch.Tensor, t_min: torch.Tensor, boxes: Sequence) -> torch.Tensor:
@@ -353,7 +347,7 @@ def blend(br: BlockRenders, d: torch.Tensor, background: torch.Tensor, mlp: Any 
     (``rgb = rgb_d + mlp(rgb_d, F, dir)``), None (``rgb = rgb_d``) or ``"mixture"``, which calls
     ``mixture(rgb_d, F, dir, blend_weights)`` (:func:`mixture_residual`; None: no residual).
     Returns :func:`composite`'s dict (without ``parts``)."""
-    order = crossing_order(br.first_t)
+    order = blend_order(br.first_t)
     blended, alpha = blend_blocks(br.colours, br.alphas, order, optical_depth=br.tau)
     # blend weights T^k alpha^k per block (for the MLP mixture and diagnostics)
     valid = order >= 0

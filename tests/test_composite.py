@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from citymath.composite import (Placed, composite, crossing_order_from_samples, geometric_order, inside_mask, owns,
+from citymath.composite import (Placed, blend_order, composite, first_sample_t, geometric_order, inside_mask, owns,
                                 seam_mask)
 from citymath.field import FieldConfig, SubModel
 from citymath.geometry import visibility_order
@@ -121,11 +121,11 @@ def test_order_is_the_crossing_order_and_agrees_with_visibility_order():
         assert [pos[b] for b in crossed] == sorted(pos[b] for b in crossed)  # visibility order agrees
 
 
-def test_crossing_order_from_samples_pads_missing_blocks():
+def test_blend_order_pads_missing_blocks():
     ray = torch.tensor([0, 0, 0, 1])
     blk = torch.tensor([2, 2, 0, 1])
     t = torch.tensor([1.0, 2.0, 3.0, 0.5], dtype=torch.float64)
-    assert crossing_order_from_samples(ray, blk, t, 3, 3).tolist() == [[2, 0, -1], [1, -1, -1], [-1, -1, -1]]
+    assert blend_order(first_sample_t(ray, blk, t, 3, 3)).tolist() == [[2, 0, -1], [1, -1, -1], [-1, -1, -1]]
 
 
 def test_seam_and_inside_masks():

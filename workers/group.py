@@ -113,7 +113,7 @@ class Group:
         """The whole cut's ``citymath.composite.BlockRenders`` from this worker's ``br`` (its blocks,
         at cut positions ``positions[rank]``; ``positions[w]`` those of worker w): one all-gather of
         colours, alphas and optical depths (differentiable, see the module doc) and one of the first
-        sample t (float64, no gradient)."""
+        sample t (float64, no gradient); ``n_samples``: this worker's."""
         from citymath.composite import BlockRenders
 
         if self.world == 1:
@@ -123,9 +123,9 @@ class Group:
         first = _Exchange.apply(br.first_t[..., None], positions, k_total, self.rank)[..., 0]
         kmax = max(len(p) for p in positions)  # every worker's share is padded to the largest
         self.bytes_sent += packed.shape[0] * kmax * (packed.shape[2] * packed.element_size() + 8)
-        n = torch.tensor([br.n_samples], dtype=torch.long, device=packed.device)
-        self.all_reduce(n)
-        return BlockRenders(full[..., :8], full[..., 8], full[..., 9], first, int(n))
+        # n_samples stays this worker's: no stage reads the group's total, and a sum would cost a
+        # collective per step
+        return BlockRenders(full[..., :8], full[..., 8], full[..., 9], first, br.n_samples)
 
     def all_reduce(self, t: torch.Tensor, average: bool = False) -> torch.Tensor:
         """Sum (or mean) of ``t`` over the group, in place."""
