@@ -229,7 +229,8 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     check_scene(q, report["views"], recipe.min_psnr)
     return {"blocks": len(entries), "levels": len(levels), "bytes": manifest["totals"]["bytes"],
             "vram_bytes": manifest["totals"]["vram_bytes"], "deferred_mlp": dm["mode"],
-            **{k: q.get(k) for k in ("baked_psnr", "trained_psnr", "baked_psnr_offpath",
+            **{k: q.get(k) for k in ("baked_psnr", "baked_psnr_fit", "trained_psnr", "baked_psnr_offpath",
+                                     "baked_psnr_fit_offpath",
                                      "trained_psnr_offpath", "baked_vs_trained_psnr", "baked_psnr_quarter",
                                      "background_px_in_footprint", "background_px_in_footprint_fields",
                                      "background_px_in_footprint_trained")},
@@ -390,7 +391,8 @@ def _score_view(folder: Path, manifest: dict, blocks: list, fields: dict | None,
     K, w, h = cam.scaled_K(scale)
     r = render_view(folder, K, cam.c2w, w, h, manifest, blocks)
     gt = cam.load_image(scale)
-    view = {"width": w, "height": h, "blocks": r["blocks"], "psnr": psnr_np(r["rgb"], gt)}
+    view = {"width": w, "height": h, "blocks": r["blocks"], "psnr": psnr_np(r["rgb"], gt),
+            "psnr_fit": psnr_np(_cross_fit_np(r["rgb"], gt), gt)}
     holes = None if seen is None else _nearest(seen, w, h)
     if holes is not None:
         view["background_px_in_footprint"] = int((holes & (r["alpha"] < 0.5)).sum())
@@ -408,6 +410,17 @@ def _score_view(folder: Path, manifest: dict, blocks: list, fields: dict | None,
         if holes is not None:  # holes the trained fields themselves have, without the bake's floors
             view["background_px_in_footprint_trained"] = int((holes & (rt["alpha_fields"] < 0.5)).sum())
     return view
+
+
+def _cross_fit_np(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """``citymath.appearance.cross_fit`` of (H, W, 3) float arrays: the render through the photo's
+    colour transform fitted on the other half of the image."""
+    import torch
+
+    from citymath.appearance import cross_fit
+
+    return cross_fit(torch.from_numpy(np.asarray(pred, dtype=np.float32)),
+                     torch.from_numpy(np.asarray(gt, dtype=np.float32))).numpy()
 
 
 def footprint_pixels(cam, part) -> np.ndarray | None:
@@ -443,6 +456,8 @@ def _quality(views: list[dict], scale: float) -> dict:
         if not group:
             continue
         out[f"baked_psnr{suffix}"] = float(np.mean([v["psnr"] for v in group]))
+        if all("psnr_fit" in v for v in group):
+            out[f"baked_psnr_fit{suffix}"] = float(np.mean([v["psnr_fit"] for v in group]))
         out[f"baked_psnr_quarter{suffix}"] = float(np.mean([v["quarter"]["psnr"] for v in group]))
         if all("psnr_trained" in v for v in group):
             out[f"trained_psnr{suffix}"] = float(np.mean([v["psnr_trained"] for v in group]))

@@ -318,15 +318,18 @@ def evaluate_cut(cut, views: list[View], mlp, early_stop: float = 1e-4, seam_box
                  chunk: int = 8192, device="cpu", targets: list | None = None, preds: list | None = None,
                  render=None) -> dict:
     """PSNR (mean over views, pooled), SSIM and, with ``seam_boxes``/``slab``, the seam PSNR (pooled
-    over pixels whose ray crosses >= 2 of those prisms inside the slab) of a cut on ``views``.
+    over pixels whose ray crosses >= 2 of those prisms inside the slab) of a cut on ``views``; each
+    PSNR also as ``*_fit``: the render through the view's own colour transform fitted on the other
+    half of the image (``citymath.appearance.cross_fit``, docs/metrics.md).
     ``targets``: images to compare with instead of the photos; ``preds``: a list that receives the
     renders (H, W, 3); ``render``: ``citymath.composite.composite``'s (a cut spread over a group)."""
+    from citymath.appearance import cross_fit
     from citymath.composite import composite, seam_mask
     from citymath.metrics import mse_to_psnr, psnr, ssim
 
-    ps, ss = [], []
-    se = n = 0.0
-    se_seam = n_seam = se_in = n_in = 0.0
+    ps, pf, ss = [], [], []
+    se = n = se_f = 0.0
+    se_seam = n_seam = se_in = n_in = se_seam_f = 0.0
     n_px = 0
     for i, v in enumerate(views):
         h, w = v.image.shape[:2]
@@ -341,7 +344,11 @@ def evaluate_cut(cut, views: list[View], mlp, early_stop: float = 1e-4, seam_box
         if not bool(m.any()):
             continue
         err = ((pred - gt) ** 2).sum(-1)  # (H, W)
+        fitted = cross_fit(pred, gt, m)
+        err_f = ((fitted - gt) ** 2).sum(-1)
         ps.append(psnr(pred, gt, m))
+        pf.append(psnr(fitted, gt, m))
+        se_f += float(err_f[m].sum())
         ss.append(ssim(pred, gt, None if v.mask is None else m))
         se += float(err[m].sum())
         n += 3.0 * float(m.sum())
@@ -350,13 +357,17 @@ def evaluate_cut(cut, views: list[View], mlp, early_stop: float = 1e-4, seam_box
             sm = seam_mask(vo, vd, torch.full((h * w,), v.near, dtype=torch.float64), seam_boxes,
                            slab[0], slab[1]).view(h, w) & m
             se_seam += float(err[sm].sum())
+            se_seam_f += float(err_f[sm].sum())
             n_seam += 3.0 * float(sm.sum())
             se_in += float(err[m & ~sm].sum())
             n_in += 3.0 * float((m & ~sm).sum())
     res = {"psnr": float(np.mean(ps)) if ps else None, "ssim": float(np.mean(ss)) if ss else None,
-           "psnr_pooled": mse_to_psnr(se / n) if n else None, "views": len(ps), "pixels": n_px}
+           "psnr_pooled": mse_to_psnr(se / n) if n else None, "views": len(ps), "pixels": n_px,
+           "psnr_fit": float(np.mean(pf)) if pf else None,
+           "psnr_fit_pooled": mse_to_psnr(se_f / n) if n else None}
     if seam_boxes is not None:
         res["seam_psnr"] = mse_to_psnr(se_seam / n_seam) if n_seam else None
+        res["seam_psnr_fit"] = mse_to_psnr(se_seam_f / n_seam) if n_seam else None
         res["seam_mse"] = se_seam / n_seam if n_seam else None
         res["seam_pixels"] = int(n_seam // 3)
         res["nonseam_psnr"] = mse_to_psnr(se_in / n_in) if n_in else None

@@ -80,8 +80,9 @@ from workers.common import (PEAK_KEY, BadInput, Checkpointer, FolderCheckpointer
 from workers.group import Group, assign, launch, peak_rss_gb
 from workers.rays import (BlockMasks, NearBounds, PixelRays, View, cache_pixels, check_cache, evaluate_cut, make_view,
                           viewer_scale, voxel_size, z_slab)
-from workers.submodel import (Heartbeat, Log, configure, freeze, inputs_digest, load_block_model, load_checkpoint,
-                              parse_models, partition_keys, placed, save_checkpoint, submodel_folder, write_submodel)
+from workers.submodel import (APPEARANCE_FILE, Heartbeat, Log, configure, freeze, inputs_digest, load_block_model,
+                              load_checkpoint, parse_models, partition_keys, placed, read_appearance, save_checkpoint,
+                              submodel_folder, write_submodel)
 
 STAGE = "refine"
 VERSION = 1
@@ -118,6 +119,10 @@ class Recipe:
     coarse_fraction: float = doc("phase 2: fraction of the steps that render a coarse level's cut "
                                  "(round robin over coarse levels) instead of level 0", 0.25)
     charbonnier_eps: float = doc("Charbonnier epsilon of the photo loss", 5e-3)
+    appearance_lr: float = doc("phase 2: Adam learning rate of the per-image colour transforms (one table "
+                               "for all blocks, from the blocks' own; used when the blocks trained with "
+                               "train.appearance on)", 1e-3)
+    appearance_weight: float = doc("phase 2: weight of the transforms' pull towards identity", 0.01)
     random_background: bool = doc("composite on a random background colour per ray in training", True)
     early_stop: float = doc("drop a block's samples once its own transmittance is below this", 1e-4)
     eval_every: int = doc("phase-2 steps between evaluations (0: only before, after phase 1 and at "
@@ -153,6 +158,8 @@ class Recipe:
         need(self, 0 < self.lr_final_factor <= 1, "lr_final_factor", "a factor in (0, 1]")
         need(self, 0 <= self.coarse_fraction < 1, "coarse_fraction", "a fraction in [0, 1)")
         need(self, self.charbonnier_eps > 0, "charbonnier_eps", "> 0")
+        need(self, self.appearance_lr > 0, "appearance_lr", "> 0")
+        need(self, self.appearance_weight >= 0, "appearance_weight", ">= 0")
         need(self, self.eval_every >= 0, "eval_every", ">= 0")
         need(self, self.eval_max_views >= 0, "eval_max_views", ">= 0")
         need(self, 0 < self.eval_scale <= 1, "eval_scale", "a scale in (0, 1]")
@@ -211,12 +218,15 @@ class Refiner:
         self.owner = {b.id: w for b, w in zip(part.blocks, owner)}
         self.models = {}
         self.src_meta = {}
+        looks = {}
         for b in part.blocks:
             if self.owner[b.id] != g.rank:
                 continue
             folder = submodel_folder(inputs[f"model:{b.id}"], b.id)
             self.models[b.id] = load_block_model(folder, b, f"model:{b.id}", device)
             self.src_meta[b.id] = read_json(folder / "model.json", "model.json")
+            if b.level == 0:
+                looks[b.id] = read_appearance(folder)
         self.levels = sorted({b.level for b in part.blocks})
         # per level: this worker's blocks in cut order, and every worker's positions in the cut
         self.cuts = {l: [placed(b, self.models[b.id]) for b in part.level_blocks(l) if b.id in self.models]
@@ -276,6 +286,9 @@ class Refiner:
                                          limit=cache_pixels(recipe.pixel_cache_mb), seed=recipe.seed)
         if len(self.rays) == 0:
             raise BadInput(f"{Path(inputs['partition']) / 'masks'}: no training pixel in any level-0 block")
+        self.appearance = self.appearance_table({k: v for d in g.gather_objects(looks) for k, v in d.items()})
+        self.app_params = ({} if self.appearance is None else
+                           {f"appearance.{n}": p for n, p in self.appearance.named_parameters()})
         evals = [k for k, c in enumerate(self.scene.cameras) if c.split == "eval"]
         if recipe.eval_max_views:
             evals = evals[: recipe.eval_max_views]
@@ -297,6 +310,21 @@ class Refiner:
         self.step = 0
         self.phase = 0
         self.wall = 0.0
+
+    def appearance_table(self, looks: dict[str, dict | None]):
+        """One per-image colour transform table for every training camera (``citymath.appearance``),
+        started from the level-0 blocks' own tables (``looks``: block id -> its appearance.json or
+        None), or None when the blocks trained without; BadInput for a mix of modes."""
+        from citymath.appearance import AppearanceTable, merge
+
+        modes = {None if t is None else t.get("mode") for t in looks.values()}
+        if modes == {None}:
+            return None
+        if len(modes) > 1:
+            raise BadInput(f"inputs: the level-0 blocks trained with different appearance modes "
+                           f"({', '.join(sorted(str(m) for m in modes))}); refine needs one")
+        init = merge([t for t in looks.values() if t is not None])
+        return AppearanceTable([c.name for c in self.rays.cams], modes.pop(), init).to(self.device)
 
     def use_lattice(self) -> None:
         """Every field evaluated on its bake lattice from here on (``citymath.field``'s
@@ -370,7 +398,7 @@ class Refiner:
                             None, early_stop=r.early_stop, chunk=8192, render=self.render(l))
             pools[l] = {"diffuse": out["diffuse"], "features": out["features"], "opacity": out["opacity"],
                         "d": rs.d.float().to(self.device), "rgb": rs.rgb.to(self.device),
-                        "weight": out["block_weight"]}
+                        "weight": out["block_weight"], "slot": self.rays.camera_of(idx).to(self.device)}
         return pools
 
     def mixture_target(self, level: int, pool: dict, idx: torch.Tensor, rgb_d: torch.Tensor) -> torch.Tensor:
@@ -413,6 +441,8 @@ class Refiner:
             for g in opt.param_groups:
                 g["lr"] = lr
             pred = rgb_d + self.mlp(rgb_d, pool["features"][idx], pool["d"][idx])
+            if r.mlp_target == "photos" and self.appearance is not None:
+                pred = self.appearance(pred, pool["slot"][idx])
             loss = losses.charbonnier(pred, target, r.charbonnier_eps)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -422,9 +452,13 @@ class Refiner:
 
     # -- phase 2: everything jointly
     def make_opt(self):
-        groups = [{"params": list(self.field_params.values()), "lr": self.recipe.lr}]
+        r = self.recipe
+        groups = [{"params": list(self.field_params.values()), "lr": r.lr, "base_lr": r.lr}]
         if self.mlp_params:
-            groups.append({"params": list(self.mlp_params.values()), "lr": self.recipe.joint_mlp_lr})
+            groups.append({"params": list(self.mlp_params.values()), "lr": r.joint_mlp_lr, "base_lr": r.joint_mlp_lr})
+        if self.app_params:
+            groups.append({"params": list(self.app_params.values()), "lr": r.appearance_lr,
+                           "base_lr": r.appearance_lr})
         return torch.optim.Adam(groups, betas=(0.9, 0.99), eps=1e-15)
 
     def level_of_step(self, step: int) -> int:
@@ -445,9 +479,8 @@ class Refiner:
         r = self.recipe
         frac = min(1.0, (step - 1) / max(1, r.steps))
         decay = r.lr_final_factor ** frac
-        opt.param_groups[0]["lr"] = r.lr * decay
-        if len(opt.param_groups) > 1:
-            opt.param_groups[1]["lr"] = r.joint_mlp_lr * decay
+        for group in opt.param_groups:
+            group["lr"] = group["base_lr"] * decay
         level = self.level_of_step(step)
         n = min(r.rays_per_batch, len(self.rays))
         g = self.gen
@@ -459,12 +492,18 @@ class Refiner:
         out = composite(self.cuts[level], rs.o.to(dev), rs.d.to(dev), rs.near.to(dev), bg.to(dev),
                         self.mlp_or_mixture(False), jitter=jitter.to(dev), early_stop=r.early_stop, grad=True,
                         render=self.render(level))
-        loss = losses.charbonnier(out["rgb"], rs.rgb.to(dev), r.charbonnier_eps)
+        rgb = out["rgb"]
+        if self.appearance is not None:  # every block's rays of a photo through that photo's one transform
+            rgb = self.appearance(rgb, self.rays.camera_of(idx).to(dev))
+        loss = losses.charbonnier(rgb, rs.rgb.to(dev), r.charbonnier_eps)
+        if self.appearance is not None and r.appearance_weight > 0:
+            loss = loss + r.appearance_weight * self.appearance.penalty()
         opt.zero_grad(set_to_none=True)
         if loss.requires_grad:
             loss.backward()
-        # the MLP's replicas took the same gradient; the mean keeps them equal where rounding could not
-        self.group.average_grads(list(self.mlp_params.values()))
+        # the MLP's and the table's replicas took the same gradient; the mean keeps them equal where
+        # rounding could not
+        self.group.average_grads(list(self.mlp_params.values()) + list(self.app_params.values()))
         opt.step()
         lv = float(loss.detach())
         if not math.isfinite(lv):
@@ -472,13 +511,12 @@ class Refiner:
         return lv
 
     def all_params(self) -> dict[str, torch.Tensor]:
-        """What a checkpoint holds: the fields' parameters, then the shared MLP's."""
-        return {**self.field_params, **self.mlp_params}
+        """What a checkpoint holds: the fields' parameters, then the shared MLP's and the per-image
+        transforms'."""
+        return {**self.field_params, **self.mlp_params, **self.app_params}
 
     def set_trainable(self, on: bool) -> None:
-        for p in self.field_params.values():
-            p.requires_grad_(on)
-        for p in self.mlp_params.values():
+        for p in self.all_params().values():
             p.requires_grad_(on)
 
 
@@ -594,7 +632,10 @@ def refine(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointe
                    "train_rays": len(R.rays), "workers": g.world,
                    "before": b0, "mlp_only": results.get("mlp_only"), "after": a0,
                    "psnr_before": b0["l0_psnr"], "psnr_after": a0["l0_psnr"],
-                   "seam_psnr_before": b0.get("l0_seam_psnr"), "seam_psnr_after": a0.get("l0_seam_psnr")}
+                   "seam_psnr_before": b0.get("l0_seam_psnr"), "seam_psnr_after": a0.get("l0_seam_psnr"),
+                   "psnr_fit_before": b0.get("l0_psnr_fit"), "psnr_fit_after": a0.get("l0_psnr_fit"),
+                   "seam_psnr_fit_before": b0.get("l0_seam_psnr_fit"),
+                   "seam_psnr_fit_after": a0.get("l0_seam_psnr_fit"), "appearance": R.appearance is not None}
     if g.world > 1:
         out_metrics.update({PEAK_KEY: max(peaks), "worker_peaks_rss_gb": list(peaks),
                             # what each worker sends reaches every other one
@@ -708,6 +749,10 @@ def write_model_set(out: Path, R: Refiner, results: dict) -> None:
                        extra={**partition_keys(b), "deferred_mlp": shared,
                               "refined_from": {"stage": src.get("stage"), "metrics": src.get("metrics")}},
                        log_lines=[line])
+    if R.group.lead and R.appearance is not None:
+        px = R.rays
+        counts = {c.name: int(px.starts[a + 1] - px.starts[a]) for a, c in enumerate(px.cams)}
+        write_json(out / APPEARANCE_FILE, R.appearance.to_json(counts))
     if R.group.lead:
         write_json(out / "modelset.json", {"format": MODEL_SET_FORMAT, "blocks": ids, "levels": R.levels,
                                            "shared_mlp": R.mlp is not None, "recipe": key_dict(R.recipe)})

@@ -48,6 +48,9 @@ from workers.common import BadInput, Checkpointer, parse, read_json, save_tensor
 
 MODEL_FORMAT = "cityweb.submodel/1"
 ADAM_KEYS = ("exp_avg", "exp_avg_sq", "step")
+#: a trained submodel's per-image colour transforms (``citymath.appearance.AppearanceTable.to_json``),
+#: present when its recipe's ``appearance`` is on; the bake never reads it (assets stay neutral)
+APPEARANCE_FILE = "appearance.json"
 
 
 # ---------------------------------------------------------------------------------------- set-up
@@ -320,6 +323,12 @@ def load_block_model(folder: Path, block, where: str, device) -> Any:
         raise BadInput(f"{Path(folder) / 'model.json'}: local frame differs from the partition's for block "
                        f"{block.id!r} (input {where})")
     return m
+
+
+def read_appearance(folder: Path) -> dict | None:
+    """A submodel folder's :data:`APPEARANCE_FILE`, or None where its training had none."""
+    path = Path(folder) / APPEARANCE_FILE
+    return read_json(path, APPEARANCE_FILE) if path.exists() else None
 
 
 def submodel_folder(models_dir: Path | str, block_id: str | None = None) -> Path:

@@ -119,6 +119,22 @@ class Town:
 
 
 @dataclass(frozen=True)
+class Appearance:
+    """Each photo's own exposure and white balance, as an auto-exposure camera takes them over a
+    capture: the photo's linear radiance times ``2^e`` (e uniform in +-``exposure_stops``) and a
+    per-channel gain uniform in 1 +- ``white_balance``, before the sRGB encoding. The draws of every
+    photo are in synth.json (``images[i].exposure_stops``, ``.white_balance``)."""
+
+    exposure_stops: float = doc("half-range of each photo's exposure offset, stops (0: none)", 0.0)
+    white_balance: float = doc("half-range of each photo's per-channel gain around 1 (0: none)", 0.0)
+    seed: int = doc("seed of the per-photo draws", 0)
+
+    @property
+    def on(self) -> bool:
+        return self.exposure_stops > 0 or self.white_balance > 0
+
+
+@dataclass(frozen=True)
 class Recipe:
     """The procedural scene and its capture (defaults: the 'toycity' demo scene)."""
 
@@ -153,6 +169,8 @@ class Recipe:
     colmap_format: Literal["binary", "text"] = doc("format of the COLMAP model in sparse/", "binary")
     sfm: bool = doc("estimate the poses with pycolmap's SfM (SIFT, exhaustive matching, "
                     "incremental mapping) and write that model instead of the true one", False)
+    appearance: Appearance = doc("per-photo exposure and white-balance variation (none by default)",
+                                 default_factory=Appearance)
     sfm_align: bool = doc("with sfm: transform the estimated model onto the true frame (similarity "
                           "fit of camera centres) before writing it", True)
 
@@ -208,6 +226,10 @@ class Recipe:
         need(self.points_per_image >= 0, "points_per_image", "a count >= 0", self.points_per_image)
         if self.sfm:
             need(self.n_images >= 3, "capture", "at least 3 views for sfm", self.n_images)
+        a = self.appearance
+        need(0 <= a.exposure_stops <= 4, "appearance.exposure_stops", "stops in [0, 4]", a.exposure_stops)
+        need(0 <= a.white_balance < 0.5, "appearance.white_balance", "a fraction in [0, 0.5)", a.white_balance)
+        need(a.seed >= 0, "appearance.seed", "an integer >= 0", a.seed)
         self._validate_town(need)
 
     def _validate_town(self, need) -> None:
@@ -1067,13 +1089,22 @@ def shade(city: City, recipe: Recipe, o: np.ndarray, D: np.ndarray, t: np.ndarra
     return rgb
 
 
-def render(city: City, recipe: Recipe, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
-    """(H, W, 3) uint8 sRGB and (H, W) float32 z-depth of one view."""
+def photo_appearance(a: Appearance, i: int) -> tuple[float, np.ndarray]:
+    """Photo ``i``'s exposure offset (stops) and per-channel white-balance gains."""
+    u = hash01(a.seed, i, np.arange(4))
+    return float((2 * u[0] - 1) * a.exposure_stops), 1.0 + (2 * u[1:] - 1) * a.white_balance
+
+
+def render(city: City, recipe: Recipe, cam: Camera, gain: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W, 3) uint8 sRGB and (H, W) float32 z-depth of one view; ``gain`` (3,) scales the linear
+    radiance (the photo's exposure and white balance)."""
     ss = recipe.supersample
     D, t, kind, idx, face = cast(city, cam, ss)
     H, W = cam.height, cam.width
     lin = shade(city, recipe, cam.C, D.reshape(-1, 3), t.ravel(), kind.ravel(), idx.ravel(), face.ravel())
     lin = lin.reshape(H, ss, W, ss, 3).mean(axis=(1, 3))
+    if gain is not None:
+        lin = lin * gain
     rgb = np.clip(np.round(_srgb(lin) * 255.0), 0, 255).astype(np.uint8)
     if ss == 1:
         depth = t
@@ -1510,6 +1541,8 @@ def recipe_json(recipe: Recipe) -> dict:
     data = to_dict(recipe)
     if recipe.style == "city":
         del data["style"], data["town"]
+    if not recipe.appearance.on:  # likewise byte-identical to the synth.json before appearance
+        del data["appearance"]
     return data
 
 
@@ -1535,8 +1568,9 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt=None) -> dict:
     (out / "depth").mkdir(parents=True, exist_ok=True)
     images, depths = [], []
     t1, c1 = time.perf_counter(), time.process_time()
-    for cam, name in zip(cams, names):
-        rgb, depth = render(city, recipe, cam)
+    looks = [photo_appearance(recipe.appearance, i) for i in range(len(cams))] if recipe.appearance.on else None
+    for i, (cam, name) in enumerate(zip(cams, names)):
+        rgb, depth = render(city, recipe, cam, None if looks is None else (2.0 ** looks[i][0]) * looks[i][1])
         write_png(out / "images" / name, rgb)
         np.save(out / "depth" / (Path(name).stem + ".npy"), depth)
         images.append(rgb)
@@ -1584,7 +1618,9 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt=None) -> dict:
         "camera": {"model": "PINHOLE", "width": recipe.width, "height": recipe.height,
                    "fx": fx, "fy": fy, "cx": cx, "cy": cy},
         "images": [{"name": n, "image_id": i + 1, "depth": f"depth/{Path(n).stem}.npy", "split": s,
-                    "kind": k, "c2w": c.c2w.tolist()}
+                    "kind": k, "c2w": c.c2w.tolist(),
+                    **({} if looks is None else {"exposure_stops": looks[i][0],
+                                                 "white_balance": [float(v) for v in looks[i][1]]})}
                    for i, (n, s, (c, k)) in enumerate(zip(names, split, cams_k))],
         "eval": [n for n, s in zip(names, split) if s == "eval"],
         "sparse": {"format": recipe.colmap_format, "poses": "sfm" if recipe.sfm else "truth",

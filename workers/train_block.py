@@ -57,16 +57,16 @@ import time
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
 
 from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
-                            describe, doc, empty_output, load_recipe, need, num, to_dict)
+                            describe, doc, empty_output, load_recipe, need, num, to_dict, write_json)
 from workers.rays import BlockMasks, PixelRays, RaySet, cache_pixels, check_cache, sparse_depth_targets, to_local
-from workers.submodel import (Heartbeat, Log, adam_tensors, configure, level_schedule, lr_schedule, read_log, read_state,
-                              recipe_digest, restore_adam, save_state, write_submodel)
+from workers.submodel import (APPEARANCE_FILE, Heartbeat, Log, adam_tensors, configure, level_schedule, lr_schedule,
+                              read_log, read_state, recipe_digest, restore_adam, save_state, write_submodel)
 
 STAGE = "train_block"
 VERSION = 2
@@ -137,6 +137,13 @@ class Recipe:
     accumulation_weight: float = doc("weight of the accumulation (opacity) entropy loss", 0.05)
     depth_weight: float = doc("weight of the sparse-point depth loss", 0.1)
     depth_window: float = doc("window of the depth loss along the ray, in sampling steps", 2.0)
+    # per-image appearance (docs/design.md §6.6)
+    appearance: Literal["none", "gain", "affine"] = doc(
+        "per-image colour transform of the rendered colour, training only (citymath.appearance): none, "
+        "gain (per-channel gain and offset: exposure and white balance) or affine (3 x 4)", "none")
+    appearance_weight: float = doc("weight of the pull of every image's transform towards identity "
+                                   "(mean squared deviation of its 3 x 4 entries)", 0.01)
+    appearance_lr: float = doc("Adam learning rate of the transforms (decays with lr)", 2e-3)
     # evaluation and checkpoints
     eval_every: int = doc("steps between evaluations on the held-out views (0: only at the end)", 200)
     eval_max_views: int = doc("held-out views used per evaluation (0: all)", 0)
@@ -167,6 +174,8 @@ class Recipe:
         need(self, self.ckpt_every >= 0, "ckpt_every", ">= 0")
         need(self, self.depth_window > 0, "depth_window", "> 0")
         need(self, self.charbonnier_eps > 0, "charbonnier_eps", "> 0")
+        need(self, self.appearance_weight >= 0, "appearance_weight", ">= 0")
+        need(self, self.appearance_lr > 0, "appearance_lr", "> 0")
 
     def field_config(self):
         from citymath.field import FieldConfig
@@ -207,6 +216,7 @@ class Batch:
     rgb: torch.Tensor  # (n, 3) float32
     depth_s: torch.Tensor  # (n,) float32 contracted arc length of a sparse point, NaN where none
     t_min: torch.Tensor  # (n,) float32 near bound of the ray's camera (block-local distance)
+    slot: torch.Tensor  # (n,) int64 the ray's camera (index into the block's training cameras)
 
 
 def local_rays(rs: RaySet, center: np.ndarray, scale: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -240,7 +250,7 @@ class Rays:
     def batch(self, idx: torch.Tensor) -> Batch:
         rs = self.pixels.take(idx)
         o, d, t_min = local_rays(rs, self.center, self.scale)
-        return Batch(o, d, rs.rgb, self.depth_of(idx), t_min)
+        return Batch(o, d, rs.rgb, self.depth_of(idx), t_min, self.pixels.camera_of(idx.long()))
 
 
 @dataclass
@@ -450,7 +460,14 @@ class Trainer:
         self.rays = rays
         self.evals = evals
         params = [p for p in self.model.parameters() if p.requires_grad]
-        self.opt = torch.optim.Adam(params, lr=recipe.lr, betas=(0.9, 0.99), eps=1e-15)
+        groups = [{"params": params, "lr_scale": 1.0}]
+        self.appearance = None
+        if recipe.appearance != "none":
+            from citymath.appearance import AppearanceTable
+
+            self.appearance = AppearanceTable([c.name for c in rays.pixels.cams], recipe.appearance).to(device)
+            groups.append({"params": list(self.appearance.parameters()), "lr_scale": recipe.appearance_lr / recipe.lr})
+        self.opt = torch.optim.Adam(groups, lr=recipe.lr, betas=(0.9, 0.99), eps=1e-15)
         self.step = 0
         self.wall = 0.0
         self.cpu = 0.0
@@ -482,7 +499,7 @@ class Trainer:
             occ.stop_seed()
         m.field.set_level_fraction(self.level_fraction(step))
         for g in self.opt.param_groups:
-            g["lr"] = self.lr_at(step)
+            g["lr"] = self.lr_at(step) * g["lr_scale"]
         n = r.rays_per_batch
         g = self.gen
         idx = torch.randint(0, len(self.rays), (n,), generator=g)
@@ -495,7 +512,12 @@ class Trainer:
                             early_stop=r.early_stop, t_min=b.t_min.to(dev))
         smp = out["samples"]
         w = out["weights"]
-        loss = losses.charbonnier(out["rgb"], b.rgb.to(dev), r.charbonnier_eps)
+        rgb = out["rgb"]
+        if self.appearance is not None:  # the photo's exposure and white balance; never baked
+            rgb = self.appearance(rgb, b.slot.to(dev))
+        loss = losses.charbonnier(rgb, b.rgb.to(dev), r.charbonnier_eps)
+        if self.appearance is not None and r.appearance_weight > 0:
+            loss = loss + r.appearance_weight * self.appearance.penalty()
         if r.distortion_weight > 0:
             loss = loss + r.distortion_weight * losses.distortion(w, smp.s0, smp.s1, smp.ray_indices, n)
         if r.accumulation_weight > 0:
@@ -547,19 +569,20 @@ class Trainer:
     # -- evaluation
     @torch.no_grad()
     def evaluate(self) -> dict:
+        from citymath.appearance import cross_fit
         from citymath.metrics import load_lpips, masked_crop, mse_to_psnr, psnr, ssim
 
         r = self.recipe
         m = self.model
         views = self.evals if r.eval_max_views <= 0 else self.evals[: r.eval_max_views]
         if not views:
-            return {"psnr": None, "ssim": None, "lpips": None, "eval_views": 0}
+            return {"psnr": None, "psnr_fit": None, "ssim": None, "lpips": None, "eval_views": 0}
         if r.lpips and self.lpips_model is None and self.lpips_note is None:
             self.lpips_model, msg = load_lpips(self.device)
             if self.lpips_model is None:
                 self.lpips_note = msg
                 self.event({"event": "lpips_unavailable", "reason": msg})
-        ps, ss, ls = [], [], []
+        ps, pf, ss, ls = [], [], [], []
         se, npx = 0.0, 0
         for v in views:
             o, d, t_min = v.local_rays()
@@ -569,6 +592,7 @@ class Trainer:
             pred = v.image.clone()
             pred[v.mask] = pred_px
             ps.append(psnr(pred, v.image, v.mask))
+            pf.append(psnr(cross_fit(pred, v.image, v.mask), v.image, v.mask))
             se += float(((pred_px - v.image[v.mask]) ** 2).sum())
             npx += int(v.mask.sum()) * 3
             rs, cs = masked_crop(v.mask, 64)
@@ -576,7 +600,7 @@ class Trainer:
             ss.append(ssim(crop_p, crop_g, crop_m))
             if self.lpips_model is not None and min(crop_m.shape) >= 32:
                 ls.append(float(self.lpips_model(crop_p, crop_g, crop_m)))
-        return {"psnr": float(np.mean(ps)), "psnr_pooled": mse_to_psnr(se / max(npx, 1)),
+        return {"psnr": float(np.mean(ps)), "psnr_fit": float(np.mean(pf)), "psnr_pooled": mse_to_psnr(se / max(npx, 1)),
                 "ssim": float(np.mean(ss)), "lpips": float(np.mean(ls)) if ls else None,
                 "eval_views": len(views), "eval_pixels": npx // 3}
 
@@ -586,7 +610,9 @@ class Trainer:
     # -- checkpoints
     def state_tensors(self) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
         t = {f"model.{k}": v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()}
-        t.update(adam_tensors(self.opt, {id(p): n for n, p in self.model.named_parameters()}, "optim."))
+        t.update(adam_tensors(self.opt, self.param_names(), "optim."))
+        if self.appearance is not None:
+            t.update({f"appearance.{k}": v.detach().cpu().contiguous() for k, v in self.appearance.state_dict().items()})
         for k, v in self.model.occupancy.state_dict().items():
             t[f"occupancy.{k}"] = v.cpu().contiguous()
         t["rng.torch"] = self.gen.get_state().contiguous()
@@ -595,6 +621,12 @@ class Trainer:
                 "recipe_sha256": recipe_digest(self.recipe), "block": self.info.id,
                 "stats": json.dumps(self.stats), "loss_acc": repr(self.loss_acc), "loss_n": str(self.loss_n)}
         return t, meta
+
+    def param_names(self) -> dict[int, str]:
+        names = {id(p): n for n, p in self.model.named_parameters()}
+        if self.appearance is not None:
+            names.update({id(p): f"appearance.{n}" for n, p in self.appearance.named_parameters()})
+        return names
 
     def save_checkpoint(self, ckpt: Checkpointer) -> None:
         t, meta = self.state_tensors()
@@ -619,7 +651,10 @@ class Trainer:
                 if tuple(sd[k].shape) != tuple(v.shape) or sd[k].dtype != v.dtype:
                     raise BadInput(f"{path}: tensor model.{k} is {sd[k].dtype} {tuple(sd[k].shape)}, expected "
                                    f"{v.dtype} {tuple(v.shape)}")
-            restore_adam(self.opt, {id(p): n for n, p in self.model.named_parameters()}, tensors, "optim.", path)
+            restore_adam(self.opt, self.param_names(), tensors, "optim.", path)
+            if self.appearance is not None:
+                ap = {k[len("appearance."):]: v for k, v in tensors.items() if k.startswith("appearance.")}
+                self.appearance.load_state_dict(ap)
             occ_sd = {k[len("occupancy."):]: v for k, v in tensors.items() if k.startswith("occupancy.")}
             self.model.load_state_dict(sd)
             self.model.occupancy.load_state_dict(occ_sd)
@@ -721,7 +756,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
         last_eval = {"loss": None, **ev}
     metrics = {"block": info.id, "steps": trainer.step, "wall_s": round(trainer.wall, 3),
                "cpu_s": round(trainer.cpu, 3),
-               "psnr": last_eval.get("psnr"), "ssim": last_eval.get("ssim"), "lpips": last_eval.get("lpips"),
+               "psnr": last_eval.get("psnr"), "psnr_fit": last_eval.get("psnr_fit"), "ssim": last_eval.get("ssim"), "lpips": last_eval.get("lpips"),
                "rays_per_s": last_eval.get("rays_per_s"), "rays_per_cpu_s": last_eval.get("rays_per_cpu_s"),
                "samples_per_ray": last_eval.get("samples_per_ray"),
                "train_rays": len(rays), "eval_views": len(evals), "threads": threads, "device": str(device)}
@@ -730,6 +765,10 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
                    extra={"sampling": {"step_contracted": recipe.step_size, "samples_per_edge": recipe.samples,
                                        "early_stop": recipe.early_stop},
                           "background": "white at evaluation; random colours in training"})
+    if trainer.appearance is not None:
+        px = rays.pixels
+        counts = {c.name: int(px.starts[a + 1] - px.starts[a]) for a, c in enumerate(px.cams)}
+        write_json(out / APPEARANCE_FILE, trainer.appearance.to_json(counts))
     return metrics
 
 
