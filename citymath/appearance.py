@@ -1,4 +1,4 @@
-"""Per-image appearance: the colour transform a photo's exposure and white balance apply (docs/design.md §6.6).
+"""Per-image appearance: the colour transform a photo's exposure and white balance apply (docs/design.md §6.9).
 
 A photo i sees the scene's neutral colour c through its own affine colour transform
 

@@ -2,7 +2,7 @@
 # every photo's exposure within +-0.5 stops and its white balance within +-10 % per channel
 # (workers/synth.py's appearance; each photo's draw in synth.json). Training learns one gain and
 # offset per channel per photo (train.appearance: gain), shared across the blocks in refinement and
-# dropped from the baked scene (docs/design.md §6.6). Otherwise configs/toycity.yaml.
+# dropped from the baked scene (docs/design.md §6.9). Otherwise configs/toycity.yaml.
 name: toycity-exposure
 source:
   kind: synth

@@ -96,7 +96,8 @@ def _num(v: Any) -> float | None:
 # composite as ``l0_*``; lod_distill and refine tag evaluation lines ``"event": "eval"``)
 ALIASES = {"psnr": ("psnr", "l0_psnr"), "ssim": ("ssim", "l0_ssim"), "lpips": ("lpips", "l0_lpips"),
            "psnr_pooled": ("psnr_pooled", "l0_psnr_pooled"), "eval_pixels": ("eval_pixels", "l0_pixels", "pixels"),
-           "seam_psnr": ("l0_seam_psnr",), "fidelity_psnr": ("fidelity_psnr",)}
+           "seam_psnr": ("l0_seam_psnr",), "fidelity_psnr": ("fidelity_psnr",),
+           "psnr_fit": ("psnr_fit", "l0_psnr_fit"), "seam_psnr_fit": ("l0_seam_psnr_fit",)}
 
 
 def read_curve(text: str, rays_per_batch: int | None = None) -> list[dict]:
@@ -339,7 +340,7 @@ def _package_rows(store, tree, name: str) -> tuple[dict, list[dict]]:
     man = _json_file(store, tree, "manifest.json") or {}
     views = [v for v in rep.get("views", []) if isinstance(v, dict)]
     package = {"node": name, "quality": man.get("quality"), "totals": man.get("totals"),
-               "views": [{k: v.get(k) for k in ("camera", "width", "height", "psnr", "psnr_trained",
+               "views": [{k: v.get(k) for k in ("camera", "width", "height", "psnr", "psnr_fit", "psnr_trained",
                                                 "psnr_baked_vs_trained", "psnr_browser_vs_reference")}
                          for v in views]}
     browser = [{"node": name, "view": str(v.get("camera")), "psnr": _num(v["psnr_browser_vs_reference"])}
@@ -873,8 +874,11 @@ def _html_package(table: dict) -> list[str]:
     q = pkg.get("quality") or {}
     scale = q.get("eval_scale", 1.0)
     at = "full resolution" if scale == 1 else f"scale {_fmt(scale)}"
-    s = [f"<p>Package (reference renderer, the viewer's level-of-detail cut, held-out views at {at}): "
-         f"baked scene {_fmt(q.get('baked_psnr'))} dB (quarter scale {_fmt(q.get('baked_psnr_quarter'))} dB), "
+    s = [f"<p>Package (reference renderer, the viewer's level-of-detail cut, held-out views at {at}; PSNR "
+         f"unfitted, the render against the photo, unless marked fitted): "
+         f"baked scene {_fmt(q.get('baked_psnr'))} dB (quarter scale {_fmt(q.get('baked_psnr_quarter'))} dB; "
+         f"fitted to each photo's colour transform on the other half of the image, docs/design.md §6.9: "
+         f"{_fmt(q.get('baked_psnr_fit'))} dB), "
          f"trained composite {_fmt(q.get('trained_psnr'))} dB ({_fmt(q.get('baked_minus_trained_db'))} dB)"
          + (f"; off the capture path: baked {_fmt(q.get('baked_psnr_offpath'))} dB, trained "
             f"{_fmt(q.get('trained_psnr_offpath'))} dB" if q.get("views_offpath") else "")
@@ -886,7 +890,8 @@ def _html_package(table: dict) -> list[str]:
         rows = [{**v, "kind": "off-path" if v.get("offpath") else "interleaved",
                  "psnr_quarter": (v.get("quarter") or {}).get("psnr")} for v in pkg["views"]]
         s.append(_table(rows, [("camera", "view"), ("kind", "kind"), ("width", "w"), ("height", "h"),
-                               ("psnr", "baked dB"), ("psnr_quarter", "baked dB (1/4)"),
+                               ("psnr", "baked dB"), ("psnr_fit", "baked dB, fitted"),
+                               ("psnr_quarter", "baked dB (1/4)"),
                                ("psnr_trained", "trained dB"),
                                ("psnr_baked_vs_trained", "baked vs trained dB"),
                                ("background_px_in_footprint", "holes px"),

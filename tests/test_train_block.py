@@ -24,8 +24,9 @@ TINY = {
 }
 
 
-def make_city(root: Path, width: int = 48, height: int = 36) -> dict:
-    """synth -> ingest -> partition (2 x 1 blocks) of a 16-view city photographed at width x height."""
+def make_city(root: Path, width: int = 48, height: int = 36, appearance: dict | None = None) -> dict:
+    """synth -> ingest -> partition (2 x 1 blocks) of a 16-view city photographed at width x height
+    (``appearance``: the synth recipe's per-photo exposure jitter)."""
     from workers import ingest, partition, synth
 
     for d in ("synth", "scene", "part"):
@@ -33,7 +34,8 @@ def make_city(root: Path, width: int = 48, height: int = 36) -> dict:
     rec = parse(synth.Recipe, {
         "width": width, "height": height, "supersample": 1, "n_buildings": 6, "n_trees": 8, "extent_m": 100.0,
         "footprint_m": [10.0, 20.0], "height_range_m": [8.0, 30.0], "points_per_image": 64, "eval_every": 4,
-        "capture": {"circles": 2, "images_per_circle": 8, "altitude_m": [50.0, 80.0], "radius_m": [90.0, 70.0]}})
+        "capture": {"circles": 2, "images_per_circle": 8, "altitude_m": [50.0, 80.0], "radius_m": [90.0, 70.0]},
+        **({"appearance": appearance} if appearance else {})})
     synth.run(rec, {}, root / "synth")
     ingest.run(ingest.Recipe(), {"source": root / "synth"}, root / "scene")
     partition.run(parse(partition.Recipe, {"grid": [2, 1], "min_cameras": 2, "min_rays_per_camera": 16}),

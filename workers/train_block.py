@@ -137,7 +137,7 @@ class Recipe:
     accumulation_weight: float = doc("weight of the accumulation (opacity) entropy loss", 0.05)
     depth_weight: float = doc("weight of the sparse-point depth loss", 0.1)
     depth_window: float = doc("window of the depth loss along the ray, in sampling steps", 2.0)
-    # per-image appearance (docs/design.md §6.6)
+    # per-image appearance (docs/design.md §6.9)
     appearance: Literal["none", "gain", "affine"] = doc(
         "per-image colour transform of the rendered colour, training only (citymath.appearance): none, "
         "gain (per-channel gain and offset: exposure and white balance) or affine (3 x 4)", "none")
