@@ -241,9 +241,10 @@ def cmd_run(args) -> int:
 
 
 def cmd_plan(args) -> int:
-    """Runs the cheap prefix (source, ingest, partition) in-process to know the blocks, then prints
-    the graph and the predicted cost (orchestrator/costmodel.py). Without the dataset (planning a
-    cluster run from a laptop) the blocks come from ``partition.grid`` and nothing is stored."""
+    """Runs the cheap prefix (source, sfm for photos without poses, ingest, partition) in-process to
+    know the blocks, then prints the graph, what sfm registered, and the predicted cost
+    (orchestrator/costmodel.py). Without the dataset (planning a cluster run from a laptop) the
+    blocks come from ``partition.grid`` and nothing is stored."""
     from orchestrator import config, costmodel, plan as planmod
     from orchestrator.dag import Driver
     from workers import ingest, partition
@@ -288,6 +289,11 @@ def cmd_plan(args) -> int:
     planmod.expand(cfg, plan, plan.node("partition"), lambda: folder)
     part = partition.Partition.load(folder)
     print(planmod.describe(plan, part.summary()))
+    if planmod.SFM in runs:  # photos posed by structure from motion: what it registered and left out
+        from workers import sfm
+
+        print()
+        print(sfm.summary(store.materialize(runs[planmod.SFM].digest)))
     scene = ingest.Scene.load(store.materialize(runs["ingest"].digest))
     print()
     print(costmodel.report(costmodel.predict_run(cfg, part, scene, plan=plan)))

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from workers import bake, ingest, lod_distill, package, partition, refine, synth, train_block, viewer_check
+from workers import bake, ingest, lod_distill, package, partition, refine, sfm, synth, train_block, viewer_check
 from workers.common import BadInput, apply_sets, doc, need, parse, read_yaml, short_repr
 
 #: A run name becomes part of run ids (store file names) and of the ``scenes/<name>`` folder.
@@ -29,11 +29,13 @@ MAX_BLOCKS = 100_000
 class Source:
     """Where the photos come from."""
 
-    kind: Literal["synth", "colmap", "transforms"] = doc(
+    kind: Literal["synth", "colmap", "transforms", "images"] = doc(
         "synth: generate the procedural city; colmap: a COLMAP model (binary or text) with an image "
-        "folder; transforms: a nerfstudio transforms.json with an image folder", "synth")
-    path: str | None = doc("dataset folder (colmap/transforms), relative to the config file", None)
+        "folder; transforms: a nerfstudio transforms.json with an image folder; images: photos "
+        "without poses (a folder of them, or one holding images/), posed by the sfm stage", "synth")
+    path: str | None = doc("dataset folder (colmap/transforms/images), relative to the config file", None)
     synth: synth.Recipe = doc("procedural city recipe (kind: synth)", default_factory=synth.Recipe)
+    sfm: sfm.Recipe = doc("structure from motion recipe (kind: images)", default_factory=sfm.Recipe)
 
     def validate(self):
         if self.kind != "synth" and not self.path:
@@ -60,6 +62,8 @@ class StageResources:
     """Resources per stage."""
 
     synth: Resources = doc("procedural city", default_factory=Resources)
+    sfm: Resources = doc("structure from motion on the photos (its CPUs are SIFT's and the mapper's "
+                         "threads)", default_factory=Resources)
     ingest: Resources = doc("ingest", default_factory=Resources)
     partition: Resources = doc("partition", default_factory=Resources)
     train_block: Resources = doc("one block's training task", default_factory=Resources)

@@ -143,6 +143,19 @@ SYNTH_S_PER_RAY = 1.8e-6     # the procedural city's ray caster: toycity at 160x
 SYNTH_FIXED_S = 1.5          # supersampling) took 7.8 / 91.6 s
 SYNTH_BYTES_PER_RAY = 560.0  # its working memory per ray of one image (the ray caster's buffers):
                              # 0.45 / 1.10 GB peak at 160x120 / 640x480 with 2x2 supersampling
+# sfm (workers/sfm.py), in process CPU seconds on the synth city's photos (AMD EPYC, 2 cores shared):
+# 24 at 160x120 (380 SIFT features each, 276 pairs) and 48 at 640x480 (4000 features, 1128 pairs),
+# small-image thresholds; real photos of megapixels (8192 features, COLMAP's thresholds) are not
+# measured yet: a rough model
+SFM_CONVERT_S_PER_PIXEL = 3.7e-7  # a photo decoded and written as PNG (also its undistortion): 0.17 s, 5.5 s
+SFM_EXTRACT_S_PER_PIXEL = 1.7e-6  # SIFT per pixel and core: 1.2 s, 24 s
+SFM_FEATURES_PER_PIXEL = 0.015    # SIFT features per pixel (capped by the thresholds' max_num_features)
+SFM_MATCH_S_PER_PAIR = 2.0e-3     # matching and verification of one pair, per core: fixed, and per
+SFM_MATCH_S_PER_KFEATURE2 = 4.8e-3  # (1000 features)^2 (brute force): 0.74 s, 88 s
+SFM_MAP_S_PER_KFEATURE = 0.1      # incremental mapping per photo and 1000 features (0.04 and 0.1 measured;
+                                  # times sqrt(n / 100) beyond 100 photos, as bundle adjustment grows with
+                                  # the model: a guess)
+SFM_BYTES_PER_FEATURE = 400.0     # the feature database and the mapper's correspondence graph, per feature
 MACROBLOCK_FRACTION_AT_64 = 0.23  # occupied 8^3 macroblocks at S = 64: measured on the toycity
                                   # bake (runs/viewer-demo-hires, bake_log.json: 116 / 512);
                                   # surfaces: the fraction falls like 64 / S at higher S
@@ -381,7 +394,8 @@ class Prediction:
         return next(s for s in self.stages if s.stage == name)
 
 
-CPU_STAGES = frozenset({planmod.SYNTH, planmod.INGEST, planmod.PARTITION, planmod.PACKAGE, planmod.VIEWER_CHECK})
+CPU_STAGES = frozenset({planmod.SYNTH, planmod.SFM, planmod.INGEST, planmod.PARTITION, planmod.PACKAGE,
+                        planmod.VIEWER_CHECK})
 
 
 def gpu_gathers_per_s() -> float:
@@ -680,6 +694,35 @@ def _synth_cost(wl: _Workload, node) -> tuple[float, float, float]:
     return secs, HOST_RUNTIME_GB * GB + sr.width * sr.height * sr.supersample**2 * SYNTH_BYTES_PER_RAY, 0.0
 
 
+def _sfm_cost(wl: _Workload, node) -> tuple[float, float, float]:
+    """workers/sfm.py on ``wl.n_img`` photos of ``wl.w`` x ``wl.h`` (the scene's, else the assumed
+    capture): conversion, SIFT per pixel (at most ``max_image_size``), matching per pair and
+    feature pair, mapping per image and feature, all spread over the task's CPUs except the mapper's
+    growth (rough: calibrated on the synth city only, see the SFM_* constants); the undistortion like
+    the conversion."""
+    from workers import colmap_sfm, sfm
+
+    r = node.recipe
+    n, px = wl.n_img, float(wl.w * wl.h)
+    small = r.thresholds == "small_images" or (r.thresholds == "auto" and max(wl.w, wl.h) < sfm.SMALL_IMAGE_PX)
+    th = colmap_sfm.SMALL_IMAGES if small else colmap_sfm.COLMAP
+    sift_px = px * min(1.0, r.max_image_size / max(wl.w, wl.h)) ** 2
+    feats = min(float(th.max_num_features), sift_px * SFM_FEATURES_PER_PIXEL)
+    method = r.matching if r.matching != "auto" else ("exhaustive" if n <= r.exhaustive_max_images else "sequential")
+    pairs = colmap_sfm.n_pairs(n, colmap_sfm.Settings(matching=method, overlap=r.sequential_overlap))
+    cpus = max(1.0, node.resources.num_cpus)
+    convert_s = n * px * SFM_CONVERT_S_PER_PIXEL
+    extract_s = n * sift_px * SFM_EXTRACT_S_PER_PIXEL / cpus
+    match_s = pairs * (SFM_MATCH_S_PER_PAIR + (feats / 1000.0) ** 2 * SFM_MATCH_S_PER_KFEATURE2) / cpus
+    map_s = n * feats / 1000.0 * SFM_MAP_S_PER_KFEATURE * max(1.0, n / 100.0) ** 0.5
+    undistort_s = n * px * SFM_CONVERT_S_PER_PIXEL if r.camera_model not in sfm.DISTORTION_FREE else 0.0
+    host = HOST_RUNTIME_GB * GB + px * 3 * 4 + n * feats * SFM_BYTES_PER_FEATURE
+    wl.notes_by_stage[node.stage] = (f"{n} photos, ~{feats:.0f} SIFT features each, {method} matching of {pairs:,} "
+                                     f"pairs; extract {_hours(extract_s)}, match {_hours(match_s)}, map "
+                                     f"{_hours(map_s)} (rough: calibrated on the synth city only)")
+    return convert_s + extract_s + match_s + map_s + undistort_s, host, 0.0
+
+
 def _ingest_cost(wl: _Workload, node) -> tuple[float, float, float]:
     secs = wl.all_px / DECODE_PIXELS_PER_S + 2 * wl.image_bytes / STORE_BYTES_PER_S + INGEST_S_PER_IMAGE * wl.n_img
     host = HOST_RUNTIME_GB * GB + wl.w * wl.h * 4 * 4 * 2
@@ -775,7 +818,8 @@ def _unmodelled_cost(wl: _Workload, node) -> tuple[float, float, float]:
     return 0.0, 0.0, 0.0
 
 
-_STAGE_COSTS = {planmod.SYNTH: _synth_cost, planmod.INGEST: _ingest_cost, planmod.PARTITION: _partition_cost,
+_STAGE_COSTS = {planmod.SYNTH: _synth_cost, planmod.SFM: _sfm_cost, planmod.INGEST: _ingest_cost,
+                planmod.PARTITION: _partition_cost,
                 planmod.TRAIN_BLOCK: _train_block_cost, planmod.LOD_DISTILL: _lod_distill_cost,
                 planmod.REFINE: _refine_cost, planmod.BAKE: _bake_cost, planmod.PACKAGE: _package_cost,
                 planmod.VIEWER_CHECK: _viewer_check_cost}

@@ -50,8 +50,8 @@ AWAIT_S = 3600.0    # how long it waits before it claims the node again itself
 # Stages whose task gets a Ray worker process of its own (``max_calls=1``): the procedural city's
 # renderer keeps its peak allocation in the process (the allocator does not hand it back), which
 # the tasks Ray runs next in that worker would carry (docs/benchmarks.md, "Stage cost against the
-# cost model at two image sizes").
-OWN_PROCESS = frozenset({"synth"})
+# cost model at two image sizes"); sfm leaves pycolmap (its glog handler, the mapper's heap) behind.
+OWN_PROCESS = frozenset({"synth", "sfm"})
 
 
 class TransientError(Exception):
@@ -217,8 +217,17 @@ def _native_stderr_held():
                     sys.stderr.write(data.decode(errors="replace"))
 
 
+def _preflight_sfm(recipe, inputs: dict[str, Path]) -> None:
+    """sfm's checks of a user's photo folder from the photos' headers (names, sizes, at least 3),
+    before any of it is stored; decoding and the reconstruction itself are the task's."""
+    from workers import sfm
+
+    with _native_stderr_held():
+        sfm.check_source(recipe, Path(inputs["source"]))
+
+
 # Checks of a node's external (user) inputs, run before they are stored (see Driver._start).
-PREFLIGHT: dict[str, Callable[[Any, dict[str, Path]], None]] = {"ingest": _preflight_ingest}
+PREFLIGHT: dict[str, Callable[[Any, dict[str, Path]], None]] = {"ingest": _preflight_ingest, "sfm": _preflight_sfm}
 
 
 class Driver:

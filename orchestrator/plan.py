@@ -1,8 +1,8 @@
 """The graph a run executes: nodes, their inputs, resources, and what is left out and why.
 
 The graph is built in two steps because the block fan-out depends on the data: the static prefix
-(source -> ingest -> partition) is known from the config alone; the per-block nodes are added by
-``expand`` once the partition artifact exists.
+(source [-> sfm] -> ingest -> partition) is known from the config alone; the per-block nodes are
+added by ``expand`` once the partition artifact exists.
 
 This module is the one place that names nodes (:data:`STAGES`, :func:`node_name`) and knows which
 stage feeds which (:func:`lod_nodes`, :func:`needs_refine`, :func:`refine_inputs`,
@@ -23,8 +23,9 @@ from workers.common import read_json
 VIEWER_DIR = Path(__file__).resolve().parents[1] / "viewer"
 
 #: The stages in pipeline order; each names its module in workers/ and the nodes of that stage.
-STAGES = ("synth", "ingest", "partition", "train_block", "lod_distill", "refine", "bake", "package", "viewer_check")
-SYNTH, INGEST, PARTITION, TRAIN_BLOCK, LOD_DISTILL, REFINE, BAKE, PACKAGE, VIEWER_CHECK = STAGES
+STAGES = ("synth", "sfm", "ingest", "partition", "train_block", "lod_distill", "refine", "bake", "package",
+          "viewer_check")
+SYNTH, SFM, INGEST, PARTITION, TRAIN_BLOCK, LOD_DISTILL, REFINE, BAKE, PACKAGE, VIEWER_CHECK = STAGES
 
 
 def node_name(stage: str, block: str | None = None) -> str:
@@ -64,6 +65,11 @@ def build(cfg: Config, base: Path) -> Plan:
     if cfg.source.kind == "synth":
         nodes.append(Node(node_name(SYNTH), SYNTH, cfg.source.synth, {}, res.synth))
         nodes.append(Node(node_name(INGEST), INGEST, cfg.ingest, {"source": node_name(SYNTH)}, res.ingest))
+    elif cfg.source.kind == "images":  # photos without poses: structure from motion first
+        source = (base / cfg.source.path).resolve()
+        nodes.append(Node(node_name(SFM), SFM, cfg.source.sfm, {}, res.sfm, external={"source": str(source)}))
+        nodes.append(Node(node_name(INGEST), INGEST, cfg.ingest, {"source": node_name(SFM)}, res.ingest))
+        left_out.append({"what": SYNTH, "reason": f"the photos come from {source} (posed by sfm)"})
     else:
         source = (base / cfg.source.path).resolve()
         nodes.append(Node(node_name(INGEST), INGEST, cfg.ingest, {}, res.ingest,

@@ -112,7 +112,7 @@ def test_empty_output_staged_and_cli_result(tmp_path, capsys):
     assert cli_result(bad) == 2 and capsys.readouterr().err == "error: x.yaml: steps: expected > 0\n"
 
 
-STAGES = ["synth", "ingest", "partition", "train_block", "lod_distill", "refine", "bake", "package", "viewer_check"]
+STAGES = ["synth", "sfm", "ingest", "partition", "train_block", "lod_distill", "refine", "bake", "package", "viewer_check"]
 
 
 @pytest.mark.parametrize("stage", STAGES)

@@ -1456,60 +1456,25 @@ def pose_errors(est_c2w: dict[str, np.ndarray], true_c2w: dict[str, np.ndarray])
 
 
 def run_sfm(recipe: Recipe, image_dir: Path, names: list[str], true_c2w: dict[str, np.ndarray], work: Path):
-    """pycolmap SIFT + exhaustive matching + incremental mapping with the known intrinsics."""
+    """pycolmap SIFT + exhaustive matching + incremental mapping with the known intrinsics
+    (workers.colmap_sfm, with its thresholds for small images)."""
     import pycolmap
 
+    from workers import colmap_sfm
+
     fx, fy, cx, cy = intrinsics(recipe)
-    db = work / "database.db"
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = "PINHOLE"
-    reader.camera_params = f"{fx!r},{fy!r},{cx!r},{cy!r}"
-    ext = pycolmap.FeatureExtractionOptions()
-    ext.num_threads = 2
-    ext.use_gpu = False
-    ext.sift.max_num_features = 4096
-    ext.sift.peak_threshold = 0.004
-    pycolmap.set_random_seed(recipe.seed)
-    loglevel = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = 1          # COLMAP's INFO lines are hundreds per run
+    group = colmap_sfm.CameraGroup(tuple(names), "PINHOLE", f"{fx!r},{fy!r},{cx!r},{cy!r}")
+    settings = colmap_sfm.Settings(thresholds=colmap_sfm.SMALL_IMAGES, refine_intrinsics=False, multiple_models=False,
+                                   seed=recipe.seed, threads=2, mapper_threads=1)
     try:
-        pycolmap.extract_features(db, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
-                                  reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
-        match = pycolmap.FeatureMatchingOptions()
-        match.num_threads = 2
-        match.use_gpu = False
-        verify = pycolmap.TwoViewGeometryOptions()
-        verify.ransac.random_seed = recipe.seed
-        pycolmap.match_exhaustive(db, matching_options=match, verification_options=verify,
-                                  device=pycolmap.Device.cpu)
-        opts = pycolmap.IncrementalPipelineOptions()
-        opts.num_threads = 1
-        opts.random_seed = recipe.seed
-        opts.multiple_models = False
-        opts.min_model_size = 3
-        opts.ba_refine_focal_length = False
-        opts.ba_refine_principal_point = False
-        opts.ba_refine_extra_params = False
-        # Small images give few features: accept thinner evidence than COLMAP's photo defaults.
-        opts.min_num_matches = 10
-        opts.mapper.init_min_num_inliers = 30
-        opts.mapper.init_min_tri_angle = 4.0
-        opts.mapper.abs_pose_min_num_inliers = 12
-        opts.mapper.abs_pose_min_inlier_ratio = 0.1
-        (work / "sfm").mkdir()
-        maps = pycolmap.incremental_mapping(db, image_dir, work / "sfm", options=opts)
-    except Exception as e:  # pycolmap raises RuntimeError/ValueError from C++
-        raise BadInput(f"sfm: pycolmap's SfM failed on the rendered images: {str(e).splitlines()[0]}") from None
-    finally:
-        pycolmap.logging.minloglevel = loglevel
+        maps = colmap_sfm.reconstruct(image_dir, [group], work, settings)
+    except colmap_sfm.SfmFailed as e:
+        raise BadInput(f"sfm: pycolmap's SfM failed on the rendered images: {e}") from None
     if not maps:
         raise BadInput(f"sfm: pycolmap's incremental mapping built no model from {len(names)} views "
                        f"of {recipe.width}x{recipe.height} (try more or larger images)")
-    rec = max(maps.values(), key=lambda r: r.num_reg_images())
-    est = {}
-    for _, img in rec.images.items():
-        if img.has_pose:
-            est[img.name] = img.cam_from_world().inverse().matrix()
+    rec = maps[0]
+    est = colmap_sfm.registered_c2w(rec)
     if len(est) < 3:
         raise BadInput(f"sfm: pycolmap registered {len(est)} of {len(names)} views (needs >= 3)")
     reg, (s, R, t), rot, trans = pose_errors(est, true_c2w)
