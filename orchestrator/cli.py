@@ -87,11 +87,11 @@ def connect(cfg, address: str | None) -> str:
     return address
 
 
-def _driver(cfg, base, store, run_id, use_ray, progress=None, prior=None, stages=None):
+def _driver(cfg, base, store, run_id, use_ray, progress=None, prior=None, stages=None, frame=None):
     from orchestrator import plan as planmod
     from orchestrator.dag import Driver
 
-    plan = planmod.build(cfg, base)
+    plan = planmod.build(cfg, base, frame)
 
     def expand(node, folder):
         new = planmod.expand(cfg, plan, node, folder)
@@ -105,7 +105,7 @@ def _driver(cfg, base, store, run_id, use_ray, progress=None, prior=None, stages
 
 def run_graph(cfg, base: Path, store, run_id: str, *, address: str | None = None,
               use_ray: bool = True, stages: tuple[str, ...] | None = None, progress: bool = True,
-              announce=None):
+              announce=None, frame=None):
     """Drive the graph of ``cfg`` under the begun run record ``run_id``, as ``run`` does; returns
     (the nodes' runs, the driver of the last pass, how it ran: 'cache', 'in-process' or the mode
     of ``connect``).
@@ -116,11 +116,14 @@ def run_graph(cfg, base: Path, store, run_id: str, *, address: str | None = None
     (``orchestrator.monitor.Progress``) unless ``progress`` is false; ``announce(line)`` gets the
     cost model's prediction for what is left before it starts (:func:`predicted_line`).
     ``use_ray=False`` computes the misses in the first pass instead; ``stages``: only the nodes
-    of these stages run (a benchmark's cut graph).
+    of these stages run (a benchmark's cut graph); ``frame``: the pinned inputs of
+    ``ingest.frame_from`` (``plan.resolve_frame``), resolved here once for both passes when not given.
     """
-    from orchestrator import monitor
+    from orchestrator import monitor, plan as planmod
 
-    _, first = _driver(cfg, base, store, run_id, use_ray=False, stages=stages)
+    if frame is None:
+        frame = planmod.resolve_frame(cfg, store)
+    _, first = _driver(cfg, base, store, run_id, use_ray=False, stages=stages, frame=frame)
     first.cached_only = use_ray
     runs, driver, mode = first.run(), first, "cache" if use_ray else "in-process"
     if use_ray and not first.complete:
@@ -133,7 +136,7 @@ def run_graph(cfg, base: Path, store, run_id: str, *, address: str | None = None
             if announce is not None:
                 announce(predicted_line(cfg, base, store, first.runs, ray.cluster_resources()))
             _, driver = _driver(cfg, base, store, run_id, use_ray=True, progress=view,
-                                prior=first, stages=stages)
+                                prior=first, stages=stages, frame=frame)
             runs = driver.run()
         finally:
             if view is not None:
@@ -178,17 +181,37 @@ def _duration(seconds: float) -> str:
 def _rollback(store, run_id, driver, created: bool) -> None:
     """Bad input: the run leaves the store as it found it (orchestrator.dag.discard_run); a
     local store that this run created is removed again if nothing else appeared in it."""
-    import shutil
-
     from orchestrator.dag import discard_run
 
     discard_run(store, run_id, driver.runs, driver.external)
+    if created:
+        _remove_new_store(store)
+
+
+def _remove_new_store(store) -> None:
+    """Remove a local store that this command created, if nothing but its empty folders (and
+    materialized copies) appeared in it."""
+    import shutil
+
     root = Path(store.url)
-    if created and store.protocol == "local" and not any(
+    if store.protocol == "local" and not any(
             p.is_file() for p in root.rglob("*") if "cache" not in p.relative_to(root).parts[:1]):
         for dirpath, _, _ in os.walk(root):
             os.chmod(dirpath, 0o755)
         shutil.rmtree(root, ignore_errors=True)
+
+
+def _resolve_frame(cfg, store, created: bool) -> dict:
+    """``plan.resolve_frame`` before anything is written: a bad pin leaves a store that this
+    command created as it found it (absent)."""
+    from orchestrator import plan as planmod
+
+    try:
+        return planmod.resolve_frame(cfg, store)
+    except BadInput:
+        if created:
+            _remove_new_store(store)
+        raise
 
 
 def cmd_run(args) -> int:
@@ -200,6 +223,7 @@ def cmd_run(args) -> int:
     store = open_store(cfg, base)
     for old in store.close_interrupted_runs():
         print(f"closed run {old}: its driver is gone (interrupted); a rerun resumes its checkpoints")
+    frame = _resolve_frame(cfg, store, created)
     run_id = f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
     store.begin_run(run_id, {"config": str(Path(args.config).resolve()), "name": cfg.name,
                              **({"overrides": list(args.set)} if args.set else {})})
@@ -210,7 +234,7 @@ def cmd_run(args) -> int:
         said.append(line)
         print(line, flush=True)
 
-    runs, driver, mode = run_graph(cfg, base, store, run_id, address=args.address, announce=announce)
+    runs, driver, mode = run_graph(cfg, base, store, run_id, address=args.address, announce=announce, frame=frame)
     bad = [r for r in runs.values() if r.bad_input]
     if bad:
         _rollback(store, run_id, driver, created)
@@ -263,13 +287,14 @@ def cmd_plan(args) -> int:
         return 0
     created = _store_is_new(cfg, base)
     store = open_store(cfg, base)
+    frame = _resolve_frame(cfg, store, created)
     # The record pins the prefix against a concurrent gc while it is computed. A plan is not a
     # run: the record goes when the plan ends (the prefix's actions stay cached), and a plan that
     # fails on bad input leaves the store as it found it, like run.
     run_id = f"plan-{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
     store.begin_run(run_id, {"config": str(Path(args.config).resolve()), "plan": True,
                              "name": cfg.name})
-    plan = planmod.build(cfg, base)
+    plan = planmod.build(cfg, base, frame)
     driver = Driver(plan, store, lambda node, folder: [], run_id, use_ray=False)
     try:
         runs = driver.run()

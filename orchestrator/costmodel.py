@@ -215,7 +215,7 @@ def capture_for(cfg) -> Capture:
     ev = cfg.ingest.eval_every or 10**9
     if cfg.source.kind == "synth":
         sr = cfg.source.synth
-        n = sr.capture.circles * sr.capture.images_per_circle + sr.capture.street_views
+        n = sr.capture.circles * sr.capture.images_per_circle + sr.capture.street_views + sr.revisit * sr.revisit_views
         return Capture(n_images=max(n, 1), width=sr.width, height=sr.height, eval_every=ev)
     return dataclasses.replace(Capture(), eval_every=ev)
 

@@ -10,6 +10,7 @@ pure, so they are tested without a cluster.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import enum
 import importlib
 import os
@@ -186,7 +187,7 @@ def _preflight_ingest(recipe, inputs: dict[str, Path]) -> None:
         raw = ingest.read_source(source, recipe)
         ingest.validate(raw, recipe, source)
         ingest.split_views(raw.names, recipe, source, raw.model_file)
-        ingest.normalize(raw, recipe)
+        ingest.normalize(raw, recipe, inputs.get("frame"))
 
 
 @contextlib.contextmanager
@@ -288,6 +289,8 @@ class Driver:
             **({"needs": monitor.needs(r.node.resources, workers_of(r.node.recipe))}
                if r.state is State.RUNNING else {}),
             **({"usage": r.usage} if r.usage else {}),
+            **({"pinned": {k: dataclasses.asdict(p) for k, p in r.node.pinned.items()}}
+               if r.node.pinned else {}),
             **({"started": r.started, "ended": r.ended} if r.ended is not None else {})}
             for name, r in self.runs.items()})
         self.on_change(self)
@@ -300,6 +303,7 @@ class Driver:
             if self.runs[node].digest:
                 found[k] = f"{self.runs[node].digest}/{sub}" if sub else self.runs[node].digest
         found.update(self._external.get(r.node.name, {}))
+        found.update({k: p.digest for k, p in r.node.pinned.items()})
         return found
 
     def _start(self, r: NodeRun, inflight: dict) -> None:
@@ -328,8 +332,9 @@ class Driver:
         if r.node.external and r.node.name not in self._checked:
             check = PREFLIGHT.get(r.node.stage)
             try:
-                if check is not None:
-                    check(r.node.recipe, {k: Path(v) for k, v in r.node.external.items()})
+                if check is not None:  # with the pinned earlier artifacts the stage reads too
+                    pinned = {k: self.store.materialize(p.digest) for k, p in r.node.pinned.items()}
+                    check(r.node.recipe, {**pinned, **{k: Path(v) for k, v in r.node.external.items()}})
             except BadInput as e:
                 return self._reject(r, e)
             self._checked.add(r.node.name)

@@ -1,8 +1,9 @@
 """The graph a run executes: nodes, their inputs, resources, and what is left out and why.
 
 The graph is built in two steps because the block fan-out depends on the data: the static prefix
-(source [-> sfm] -> ingest -> partition) is known from the config alone; the per-block nodes are
-added by ``expand`` once the partition artifact exists.
+(source [-> sfm] -> ingest -> partition) is known from the config alone (and, with a pinned frame,
+an earlier run of the store: :func:`resolve_frame`); the per-block nodes are added by ``expand``
+once the partition artifact exists.
 
 This module is the one place that names nodes (:data:`STAGES`, :func:`node_name`) and knows which
 stage feeds which (:func:`lod_nodes`, :func:`needs_refine`, :func:`refine_inputs`,
@@ -17,8 +18,9 @@ from pathlib import Path
 from typing import Any, Callable
 
 from orchestrator.config import Config, Resources
+from orchestrator.store import Store, StoreError, is_plan_record, run_config_name
 from workers import viewer_check
-from workers.common import read_json
+from workers.common import BadInput, read_json
 
 VIEWER_DIR = Path(__file__).resolve().parents[1] / "viewer"
 
@@ -34,6 +36,17 @@ def node_name(stage: str, block: str | None = None) -> str:
     return stage if block is None else f"{stage}[{block}]"
 
 
+@dataclass(frozen=True)
+class Pinned:
+    """An input that an earlier run of the store produced (``ingest.frame_from``): the output tree
+    ``digest`` of node ``node`` of run ``run_id``, already stored, keyed by its content like any
+    input (docs/design.md §2.6)."""
+
+    run_id: str
+    node: str
+    digest: str
+
+
 @dataclass
 class Node:
     """One stage instance: ``stage`` names the module in workers/, ``inputs`` map an input name to
@@ -46,6 +59,7 @@ class Node:
     resources: Resources
     block: str | None = None
     external: dict[str, str] = field(default_factory=dict)  # input name -> local folder
+    pinned: dict[str, Pinned] = field(default_factory=dict)  # input name -> an earlier run's artifact
 
 
 @dataclass
@@ -57,8 +71,58 @@ class Plan:
         return next(n for n in self.nodes if n.name == name)
 
 
-def build(cfg: Config, base: Path) -> Plan:
-    """The static prefix of the graph."""
+#: what a pinned frame gives: node -> (its input name, the node of the earlier run that made it)
+PIN_INPUTS = {INGEST: ("frame", INGEST), PARTITION: ("grid", PARTITION)}
+
+
+def resolve_frame(cfg: Config, store: Store) -> dict[str, Pinned]:
+    """``ingest.frame_from`` as the pinned inputs {input name: Pinned} (empty when unset).
+
+    ``latest`` is the newest succeeded run of the config's name, else the run id given, which must
+    exist, have succeeded and belong to this config name (one-line ``BadInput`` otherwise). A run
+    that was itself pinned passes on its own pins: the frame is the one the first run found and the
+    grid that run's partition, so a rerun of a pinned config keys its nodes as the previous one did.
+    """
+    want = cfg.ingest.frame_from
+    if want is None:
+        return {}
+    where = f"ingest.frame_from: {want}"
+    if want == "latest":
+        runs = [r for r in store.list_runs() if not is_plan_record(r) and r.get("state") == "succeeded"
+                and run_config_name(r) == cfg.name]
+        if not runs:
+            raise BadInput(f"{where}: the store {store.url} has no succeeded run of {cfg.name!r}")
+        rec = runs[-1]
+    else:
+        try:
+            rec = store.get_run(want)
+        except (StoreError, ValueError):
+            raise BadInput(f"{where}: no such run in the store {store.url}") from None
+        if is_plan_record(rec):
+            raise BadInput(f"{where}: that is a plan's record, not a run")
+        if run_config_name(rec) != cfg.name:
+            raise BadInput(f"{where}: that run is of config {run_config_name(rec)!r}, not {cfg.name!r} "
+                           "(a frame is pinned within one config name)")
+        if rec.get("state") != "succeeded":
+            raise BadInput(f"{where}: that run {rec.get('state', 'has no state')}, expected a succeeded run")
+    pins = {}
+    for node, (name, made_by) in PIN_INPUTS.items():
+        rec_node = rec.get("nodes", {}).get(node) or {}
+        earlier = (rec_node.get("pinned") or {}).get(name)
+        pin = Pinned(**earlier) if earlier else Pinned(rec["run_id"], made_by, rec_node.get("outputs") or "")
+        try:
+            store.open_tree(pin.digest)
+        except (StoreError, ValueError):
+            raise BadInput(f"{where}: the {made_by} output of run {pin.run_id} is not in the store (none "
+                           "recorded, or collected by gc: name a run to keep it)") from None
+        pins[name] = pin
+    return pins
+
+
+def build(cfg: Config, base: Path, frame: dict[str, Pinned] | None = None) -> Plan:
+    """The static prefix of the graph; ``frame``: the pinned inputs of :func:`resolve_frame`, which
+    the ingest and partition nodes then read (``cfg.ingest.frame_from`` unresolved without them:
+    the ingest task refuses to run)."""
     nodes: list[Node] = []
     left_out: list[dict[str, str]] = []
     res = cfg.resources
@@ -76,6 +140,10 @@ def build(cfg: Config, base: Path) -> Plan:
                           external={"source": str(source)}))
         left_out.append({"what": SYNTH, "reason": f"the photos come from {source}"})
     nodes.append(Node(node_name(PARTITION), PARTITION, cfg.partition, {"scene": node_name(INGEST)}, res.partition))
+    for n in nodes:
+        if frame and n.stage in PIN_INPUTS:
+            name = PIN_INPUTS[n.stage][0]
+            n.pinned[name] = frame[name]
     return Plan(nodes, left_out)
 
 
@@ -220,7 +288,8 @@ def describe(plan: Plan, partition_summary: str | None = None) -> str:
     lines = ["stages:"]
     for n in plan.nodes:
         r = n.resources
-        deps = ", ".join(f"{k}<-{v}" for k, v in {**n.inputs, **n.external}.items()) or "-"
+        pins = {k: f"{p.node}@{p.run_id}" for k, p in n.pinned.items()}
+        deps = ", ".join(f"{k}<-{v}" for k, v in {**n.inputs, **n.external, **pins}.items()) or "-"
         lines.append(f"  {n.name:<28} cpus={r.num_cpus:g} gpus={r.num_gpus:g} "
                      f"retries={r.max_retries}  inputs: {deps}")
     if partition_summary:

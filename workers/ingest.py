@@ -53,6 +53,9 @@ Normalization (``world = s * R @ (source - c0)``, kept as the float64 4x4 ``worl
 * **Azimuth** (``recipe.align_xy``): ``"pca"`` turns the footprint's major principal axis (of the
   points within the robust radius) onto +x, its sign fixed by the third moment; ``"none"`` uses the
   smallest rotation taking up to +z.
+* **Pinned frame** (input ``frame``, an earlier scene; ``recipe.frame_from`` in a run): that scene's
+  ``world_from_source`` instead of all of the above, checked on the photos both hold, which keep
+  its poses (:func:`pinned_frame`, docs/design.md §2.6); scene.json then records it as ``frame``.
 
 Every step is equivariant, so the normalized scene is invariant to a similarity transform of the
 input up to a rotation about z (none at all with ``pca`` where the footprint's principal axes are
@@ -69,6 +72,7 @@ import hashlib
 import math
 import mmap
 import os
+import re
 import shutil
 import struct
 from dataclasses import dataclass, field
@@ -83,7 +87,7 @@ import numpy as np
 import OpenImageIO as oiio
 
 from workers.common import (BadInput, Checkpointer, add_recipe_args, check_inputs, cli_result, describe, doc,
-                            load_recipe, read_json, staged, to_dict, write_json)
+                            key_dict, load_recipe, read_json, short_repr, staged, write_json)
 
 STAGE = "ingest"
 VERSION = 1
@@ -92,6 +96,11 @@ SCENE_FORMAT = "cityweb.scene/1"
 _PINHOLE_LIKE = {"SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV"}
 _GL_TO_CV = np.diag([1.0, -1.0, -1.0])  # camera axes: OpenGL (x right, y up, z back) -> OpenCV
 _ROTATION_TOL = 1e-3  # |det - 1| and |R^T R - I|: exports rounded to 6 digits are off by ~1e-6
+_RUN_REF = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")  # a run id as the store names runs, or latest
+# a photo the pinned frame shares must be where the frame has it: within this fraction of the
+# footprint diameter, and this much in each entry of its rotation (a new reconstruction moves every
+# pose by far more); also the distance within which a point is one of the frame's
+_FRAME_TOL = 1e-6
 
 
 @dataclass(frozen=True)
@@ -120,6 +129,12 @@ class Recipe:
         "explicit eval image names; empty: synth.json's eval names if present, else eval_every", ())
     min_images: int = doc("fewest registered images accepted", 3)
     min_points: int = doc("fewest sparse points accepted", 1)
+    frame_from: str | None = doc(
+        "keep the world frame of an earlier run of this config (a run id, or latest: its newest "
+        "succeeded run) and the block grid of its partition, so new photos do not move them "
+        "(docs/design.md §2.6): the orchestrator passes that run's scene as the input frame "
+        "(standalone: --frame DIR), and up, align_xy, scale and auto_extent are then not used; "
+        "unset: the frame is found from the data", None, key=False)
 
     def validate(self) -> None:
         if not 0.0 <= self.robust_quantile < 0.5:
@@ -134,6 +149,8 @@ class Recipe:
             raise BadInput(f"auto_extent: expected > 0, got {self.auto_extent}")
         if not isinstance(self.scale, str) and self.scale <= 0:
             raise BadInput(f"scale: expected auto, metric or a number > 0, got {self.scale}")
+        if self.frame_from is not None and not _RUN_REF.fullmatch(self.frame_from):
+            raise BadInput(f"frame_from: expected a run id or latest, got {short_repr(self.frame_from)}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -961,6 +978,39 @@ def _ground_height(h: np.ndarray, diameter: float, q: float) -> float:
 
 
 @dataclass
+class _Pinned:
+    """A pinned world frame (input ``frame``: an earlier scene): its ``world_from_source``, kept
+    verbatim, the poses of the photos it shares with the source (checked to agree with the
+    source's, then kept bit for bit), its sparse points and what scene.json records of it
+    (``frame``)."""
+
+    world_from_source: np.ndarray
+    c2w: dict[str, np.ndarray]
+    points: np.ndarray  # (M, 3) the earlier scene's sparse points
+    tol: float  # world units within which a point is one of those
+    record: dict
+
+    def snap(self, P: np.ndarray, window: int = 64) -> np.ndarray:
+        """``P`` (N, 3) with each point that lies within ``tol`` (on every axis) of exactly one
+        earlier point replaced by it: the points both runs hold, bit for bit as they were. The
+        candidates are the earlier points within ``tol`` in x (sorted), at most ``window`` of them."""
+        order = np.argsort(self.points[:, 0], kind="stable")
+        xs = self.points[order, 0]
+        lo = np.searchsorted(xs, P[:, 0] - self.tol, side="left")
+        n = np.searchsorted(xs, P[:, 0] + self.tol, side="right") - lo
+        match, count = np.zeros(len(P), dtype=np.int64), np.where(n <= window, 0, 2)
+        for k in range(min(int(n.max(initial=0)), window)):
+            i = np.flatnonzero(k < n)
+            near = order[lo[i] + k]
+            ok = np.all(np.abs(self.points[near] - P[i]) <= self.tol, axis=1)
+            match[i[ok]] = near[ok]
+            count[i[ok]] += 1
+        out = P.copy()
+        out[count == 1] = self.points[match[count == 1]]
+        return out
+
+
+@dataclass
 class _Norm:
     s: float
     R: np.ndarray  # (3, 3) source -> world rotation
@@ -968,8 +1018,11 @@ class _Norm:
     up_method: str
     scale_mode: str
     diameter_source: float
+    pinned: _Pinned | None = None
 
     def matrix(self) -> np.ndarray:
+        if self.pinned is not None:
+            return self.pinned.world_from_source.copy()
         M = np.eye(4)
         M[:3, :3] = self.s * self.R
         M[:3, 3] = -self.s * self.R @ self.c0
@@ -993,9 +1046,12 @@ def _level_frame(P: np.ndarray, n: np.ndarray, cam_scale: float, q: float, where
     return R0, Pr, gm, r, radius, ground
 
 
-def normalize(raw: _Raw, recipe: Recipe) -> _Norm:
+def normalize(raw: _Raw, recipe: Recipe, frame: Path | None = None) -> _Norm:
     """The similarity (rotation, origin, scale) that brings ``raw`` into the scene frame: z up,
-    the ground at z = 0, scaled as ``recipe.scale`` says."""
+    the ground at z = 0, scaled as ``recipe.scale`` says; with ``frame`` (an earlier scene
+    folder), that scene's (:func:`pinned_frame`)."""
+    if frame is not None:
+        return pinned_frame(raw, Path(frame))
     m = raw.C.mean(0)
     C = raw.C - m
     P = raw.points - m
@@ -1034,6 +1090,52 @@ def normalize(raw: _Raw, recipe: Recipe) -> _Norm:
     else:
         s, mode = float(recipe.scale), "fixed factor"
     return _Norm(s, R, c0, how, mode, diameter)
+
+
+def pinned_frame(raw: _Raw, frame: Path) -> _Norm:
+    """The world frame of the earlier scene ``frame`` applied to ``raw`` (docs/design.md §2.6).
+
+    ``s`` is that scene's scale factor, ``R`` its 3x3 over ``s`` and ``c0`` solves its translation,
+    so new photos and points land where that run would have put them (to float64 rounding), and its
+    ``world_from_source`` is kept verbatim. The frame applies only to the same source coordinates:
+    the photos both hold (by name) must be where the frame has them, within ``_FRAME_TOL`` of the
+    footprint diameter and of each rotation entry, else bad input (a new reconstruction of the
+    photos has coordinates of its own); those photos keep the frame's poses bit for bit, and the
+    points it holds its coordinates (:meth:`_Pinned.snap`)."""
+    where = frame / "scene.json"
+    old = Scene.load(frame)
+    try:
+        scale = old.meta["scale"]
+        s, mode, diameter = float(scale["factor"]), str(scale["mode"]), float(scale["footprint_diameter_source"])
+    except (KeyError, TypeError, ValueError):
+        raise BadInput(f"{where}: scale: expected factor, mode and footprint_diameter_source (a scene "
+                       "written by ingest)") from None
+    M = old.world_from_source
+    A = M[:3, :3]
+    if not (np.all(np.isfinite(M)) and s > 0 and np.array_equal(M[3], [0.0, 0.0, 0.0, 1.0])
+            and np.abs(A.T @ A / (s * s) - np.eye(3)).max() <= _ROTATION_TOL and np.linalg.det(A) > 0):
+        raise BadInput(f"{where}: world_from_source: expected a similarity of scale {s:g} (scale.factor)")
+    R = A / s
+    c0 = np.linalg.solve(A, -M[:3, 3])
+    known = {c.name: c for c in old.cameras}
+    shared = [i for i, n in enumerate(raw.names) if n in known]
+    if not shared:
+        raise BadInput(f"frame: none of the {len(raw.names)} photos of {raw.model_file} is in {where}; a "
+                       "pinned frame applies to the coordinates of the photos it holds (expected some of them)")
+    Cw = s * (raw.C[shared] - c0) @ R.T
+    Rw = np.einsum("ij,njk->nik", R, raw.R[shared])
+    moved = np.linalg.norm(Cw - np.array([known[raw.names[i]].center for i in shared]), axis=1) / (s * diameter)
+    turned = np.abs(Rw - np.array([known[raw.names[i]].c2w[:, :3] for i in shared])).max(axis=(1, 2))
+    worst = int(np.argmax(np.maximum(moved, turned)))
+    if max(moved[worst], turned[worst]) > _FRAME_TOL:
+        raise BadInput(f"frame: photo {raw.names[shared[worst]]} of {raw.model_file} is "
+                       f"{moved[worst]:.3g} footprints and {turned[worst]:.3g} (rotation entry) from its pose in "
+                       f"{where} (expected at most {_FRAME_TOL:g}): the source coordinates moved (a new "
+                       "reconstruction?); a pinned frame needs the same ones")
+    sha = hashlib.sha256(where.read_bytes()).hexdigest()
+    pinned = _Pinned(M.copy(), {raw.names[i]: known[raw.names[i]].c2w.copy() for i in shared}, old.points,
+                     _FRAME_TOL * s * diameter, {"scene_sha256": sha, "shared_photos": len(shared)})
+    return _Norm(s, R, c0, f"the frame of scene {sha[:12]}: {old.up_method}", mode, diameter, pinned)
 
 
 def split_views(names: list[str], recipe: Recipe, source: Path,
@@ -1078,16 +1180,20 @@ def split_views(names: list[str], recipe: Recipe, source: Path,
 
 
 def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer | None = None) -> dict:
-    """Read, validate and normalize ``inputs["source"]``; write the scene artifact into ``out``."""
-    check_inputs(inputs, "ingest", ["source"])
+    """Read, validate and normalize ``inputs["source"]`` (in the frame of ``inputs["frame"]``, an
+    earlier scene, when given); write the scene artifact into ``out``."""
+    check_inputs(inputs, "ingest", ["source"], optional=["frame"])
+    if recipe.frame_from is not None and "frame" not in inputs:
+        raise BadInput(f"frame_from: {recipe.frame_from} names a run, which the orchestrator turns into "
+                       "the input frame; standalone, pass that run's scene folder (--frame DIR)")
     source = Path(inputs["source"])
     raw = read_source(source, recipe)
     shas, depths = validate(raw, recipe, source)
     split, split_how, offpath = split_views(raw.names, recipe, source, raw.model_file)
-    norm = normalize(raw, recipe)
+    norm = normalize(raw, recipe, inputs.get("frame"))
     Rw = np.einsum("ij,njk->nik", norm.R, raw.R)
     Cw = norm.points(raw.C)
-    Pw = norm.points(raw.points)
+    Pw = norm.points(raw.points) if norm.pinned is None else norm.pinned.snap(norm.points(raw.points))
     q = recipe.robust_quantile
     bounds = {"min": np.quantile(Pw, q, axis=0).tolist(), "max": np.quantile(Pw, 1 - q, axis=0).tolist()}
     with staged(Path(out)) as tmp:
@@ -1103,16 +1209,22 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
                 d = np.load(depths[i], allow_pickle=False).astype(np.float64) * norm.s
                 np.save(tmp / drel, d.astype(np.float32))
             fx, fy, cx, cy = (float(v) for v in raw.intr[i])
+            c2w = np.hstack([Rw[i], Cw[i][:, None]])
+            if norm.pinned is not None and name in norm.pinned.c2w:
+                c2w = norm.pinned.c2w[name]  # a photo of the pinned frame keeps its pose bit for bit
             cams.append(Camera(name=name, width=int(raw.sizes[i, 0]), height=int(raw.sizes[i, 1]),
-                               fx=fx, fy=fy, cx=cx, cy=cy, c2w=np.hstack([Rw[i], Cw[i][:, None]]),
+                               fx=fx, fy=fy, cx=cx, cy=cy, c2w=c2w,
                                split=split[i], image=rel, sha256=shas[i], depth=drel, root=tmp))
+        # the recipe as its key sees it: frame_from only says where the input frame came from
         meta = {"source": {"format": raw.kind, "model": os.path.relpath(raw.model_file, source),
                            "unregistered_images": raw.unregistered},
                 "scale": {"mode": norm.scale_mode, "factor": norm.s,
                           "footprint_diameter_source": norm.diameter_source},
-                "split": split_how, "recipe": to_dict(recipe)}
+                "split": split_how, "recipe": key_dict(recipe)}
         if offpath:  # only then: other scenes' scene.json stays byte-identical
             meta["eval_offpath"] = offpath
+        if norm.pinned is not None:  # likewise
+            meta["frame"] = norm.pinned.record
         scene = Scene(cams, Pw, raw.rgb, norm.matrix(), norm.up_method, bounds, 0.0, meta, tmp)
         scene.save(tmp)
     n_eval = split.count("eval")
@@ -1133,11 +1245,13 @@ def main(argv: list[str] | None = None) -> int:
         epilog="recipe keys:\n" + describe(Recipe, "  "))
     ap.add_argument("--source", required=True, help="source folder (COLMAP model or transforms.json, images/)")
     ap.add_argument("--out", required=True, help="output folder (created; must be empty)")
+    ap.add_argument("--frame", help="an earlier scene folder whose world frame to keep (the photos it shares "
+                                    "with the source must have the same poses there)")
     add_recipe_args(ap)
     ap.add_argument("--summary", action="store_true", help="print the scene summary after the run")
     args = ap.parse_args(argv)
-    rc = cli_result(lambda: run(load_recipe(Recipe, args.recipe, args.set, "ingest"), {"source": Path(args.source)},
-                                Path(args.out)))
+    inputs = {"source": Path(args.source), **({"frame": Path(args.frame)} if args.frame else {})}
+    rc = cli_result(lambda: run(load_recipe(Recipe, args.recipe, args.set, "ingest"), inputs, Path(args.out)))
     if rc == 0 and args.summary:
         print(summary(args.out))
     return rc

@@ -39,6 +39,14 @@ camera, level-0 block) pair, weighted by the pair's rays; with d_lo, d_hi their 
 ``max_levels``. Coarse blocks are distilled from their children, so they need no minimum of cameras
 (their cameras and masks are still written, for evaluation and joint refinement); a coarse cell with
 no children is dropped.
+
+Pinned grid (input ``grid``: an earlier partition of a scene in the same frame, what
+``ingest.frame_from`` gives a run, docs/design.md §2.6). Its levels (origin, cell, counts) and
+footprint are kept, and with them the levels it left out, so new photos move no cell edge; the keys
+that place the grid and pick the levels (``grid``, ``block_size_m``, ``footprint``,
+``footprint_quantile``, ``lod``, ``max_levels``, ``lod_quantile``) are then not used. Everything
+that depends on the photos is found again for the new scene: each cell's z range, the merges and
+drops of the min-cameras rule, every block's cameras and pixels.
 """
 
 from __future__ import annotations
@@ -616,8 +624,9 @@ def _bid(level: int, i: int, j: int) -> str:
 
 
 def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer | None = None) -> dict:
-    """Cut ``inputs["scene"]`` into blocks and levels; write partition.json and masks/ (pixel runs) into ``out``."""
-    check_inputs(inputs, "partition", ["scene"])
+    """Cut ``inputs["scene"]`` into blocks and levels (those of ``inputs["grid"]``, an earlier
+    partition in the scene's frame, when given); write partition.json and masks/ (pixel runs) into ``out``."""
+    check_inputs(inputs, "partition", ["scene"], optional=["grid"])
     scene = Scene.load(inputs["scene"])
     r = recipe
     cams = scene.cameras
@@ -625,12 +634,18 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     evals = [k for k, c in enumerate(cams) if c.split == "eval"]
     if not train:
         raise BadInput(f"{Path(inputs['scene']) / 'scene.json'}: no training cameras")
-    lo, hi = _footprint(scene, r)
-    all_levels = _level_grids(lo, hi, r)
+    sha = hashlib.sha256((Path(inputs["scene"]) / "scene.json").read_bytes()).hexdigest()
+    left_out: list[dict] = []
+    pinned, pinned_sha = pinned_grid(Path(inputs["grid"]), scene, sha) if "grid" in inputs else (None, None)
+    if pinned is None:
+        lo, hi = _footprint(scene, r)
+        all_levels = _level_grids(lo, hi, r)
+    else:
+        all_levels = pinned.levels
+        lo, hi = (np.asarray(pinned.meta["footprint"][k], dtype=np.float64) for k in ("min", "max"))
     lv0 = all_levels[0]
     B = _Builder(scene, r, all_levels)
-    left_out: list[dict] = []
-    grid_desc = _grid_desc(r, lv0)
+    grid_desc = _grid_desc(r, lv0) if pinned is None else f"the pinned grid ({lv0.nx}x{lv0.ny} blocks)"
     Cs = np.array([cams[k].center for k in train])
     _refuse_hopeless_grid(r, B, cams, train, Cs, lo, hi, lv0, grid_desc)
 
@@ -640,7 +655,12 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     ids0 = list(geo0)
     counts0 = B.seen_counts(train, [geo0[b] for b in ids0])
 
-    n_levels, lod_info = _lod_levels(r, len(all_levels), [geo0[b] for b in ids0], counts0, Cs, grid_desc, left_out)
+    if pinned is None:
+        n_levels, lod_info = _lod_levels(r, len(all_levels), [geo0[b] for b in ids0], counts0, Cs, grid_desc,
+                                         left_out)
+    else:  # the levels too are the pinned partition's, and why it built no more
+        n_levels, lod_info = len(all_levels), pinned.meta.get("lod", {})
+        left_out += [e for e in pinned.left_out if str(e.get("what", "")).startswith("LOD level")]
     levels = all_levels[:n_levels]
     spans, geos = _merge_weak_blocks(r, B, train, geo0, counts0, n_levels, grid_desc, left_out)
     final, children = _coarse_levels(B, levels, spans, geos, left_out)
@@ -656,17 +676,36 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
             raise BadInput(f"{grid_desc}: block {worst.id} spans at most {worst.view_px:.1f} pixels in "
                            f"the views that see it (expected >= {r.min_block_pixels:g}); the grid is finer "
                            "than the cameras can support")
-        sha = hashlib.sha256((Path(inputs["scene"]) / "scene.json").read_bytes()).hexdigest()
         part.meta = {"grid": [lv0.nx, lv0.ny], "footprint": {"min": lo.tolist(), "max": hi.tolist()},
                      "image_sizes": [[c.width, c.height] for c in cams], "scene_sha256": sha,
                      "lod": lod_info, "recipe": to_dict(r),
                      "unassigned_ray_fraction": unassigned_px / max(total_px, 1)}
+        if pinned is not None:  # only then: other partitions stay byte-identical
+            part.meta["grid_from"] = {"partition_sha256": pinned_sha}
         part.save(tmp)
     return {"n_levels": n_levels, "n_blocks": len(blocks),
             "blocks_per_level": [len(ks) for ks in by_level],
             "n_rays": int(sum(b.n_rays for b in blocks if b.level == 0)),
             "unassigned_ray_fraction": unassigned_px / max(total_px, 1),
             "n_left_out": len(left_out), "grid": [lv0.nx, lv0.ny]}
+
+
+def pinned_grid(folder: Path, scene: Scene, scene_sha: str) -> tuple[Partition, str]:
+    """The earlier partition ``folder`` whose levels (origin, cell, nx, ny) and footprint a partition
+    of ``scene`` (whose scene.json has digest ``scene_sha``) keeps, and its partition.json's sha256
+    (docs/design.md §2.6). It must be in the scene's frame: cut from the scene whose frame the scene
+    pins (scene.json ``frame``), or from this very scene."""
+    where = folder / "partition.json"
+    part = Partition.load(folder)
+    frame = (scene.meta.get("frame") or {}).get("scene_sha256", scene_sha)
+    cut_from = part.meta.get("scene_sha256")
+    if cut_from != frame:
+        raise BadInput(f"grid: {where} was cut from scene {str(cut_from)[:12]}, but this scene's frame is "
+                       f"scene {frame[:12]}'s; a pinned grid needs the scene in its frame (ingest with "
+                       "that run's scene as the frame)")
+    if not part.levels or "footprint" not in part.meta:
+        raise BadInput(f"{where}: expected levels and a footprint (a partition written by this stage)")
+    return part, hashlib.sha256(where.read_bytes()).hexdigest()
 
 
 def _refuse_hopeless_grid(r: Recipe, B: _Builder, cams, train: list[int], Cs: np.ndarray, lo: np.ndarray,
@@ -880,11 +919,14 @@ def main(argv: list[str] | None = None) -> int:
         epilog="recipe keys:\n" + describe(Recipe, "  "))
     ap.add_argument("--scene", required=True, help="scene folder (written by ingest)")
     ap.add_argument("--out", required=True, help="output folder (created; must be empty)")
+    ap.add_argument("--grid", metavar="DIR", help="an earlier partition folder whose block grid and levels to "
+                                                  "keep (the scene must be in its frame: ingest --frame); the "
+                                                  "recipe keys that place a grid and pick levels are then not used")
     add_recipe_args(ap)
     ap.add_argument("--summary", action="store_true", help="print the partition summary after the run")
     args = ap.parse_args(argv)
-    rc = cli_result(lambda: run(load_recipe(Recipe, args.recipe, args.set, "partition"), {"scene": Path(args.scene)},
-                                Path(args.out)))
+    inputs = {"scene": Path(args.scene), **({"grid": Path(args.grid)} if args.grid else {})}
+    rc = cli_result(lambda: run(load_recipe(Recipe, args.recipe, args.set, "partition"), inputs, Path(args.out)))
     if rc == 0 and args.summary:
         print(summary(args.out))
     return rc

@@ -37,6 +37,23 @@ Blinn-Phong highlights) and writes
   ``eval`` never trains on them) and, for the town, ``eval_offpath`` (the off-path subset of
   ``eval``) and ``world_from_source`` (the 4x4 that takes the shifted model back to the true frame).
 
+Visits back (``revisit`` > 0, docs/design.md §2.6): the city changes and is photographed again.
+Visit k finds one more building changed, the one nearest a hashed point of the middle of the
+scene (:func:`revisit_building`): raised by ``REVISIT_RAISE`` (a tower with it) and given the
+wall and roof colours of its palette farthest from its own and a new window pattern
+(:func:`changed_city`). The photos of the earlier visits are kept as they were taken, byte for byte
+(their images, depth maps and poses; a second visit does not reshoot the city), and visit k appends
+``revisit_views`` photos of its building, rendered in the city as it then stands, from a ring around
+it at moderate altitude (:func:`revisit_cameras`). So the dataset holds stale photos of the changed
+building, as new photos of one street beside an old capture do. Held out: the earlier photos as
+before (``eval_every`` on their indices), and every ``REVISIT_EVAL_EVERY``-th new photo of each visit
+(the 0th, 4th, ...; none when ``eval_every`` is 0). Sparse points are seeded in every capture view,
+the new ones included (after the earlier ones, which keep their coordinates). ``synth.json`` gets
+``revisit``: per visit the building, its height before and after, its new photos, their held-out
+ones, and the earlier photos that see the building (``stale``: a pixel-centre ray hits it as it was
+photographed or as it now stands); each new photo's entry in ``images`` has ``kind: revisit`` and
+its ``visit``. With ``revisit: 0`` the output is byte-identical to the one before revisits existed.
+
 Frames: world z up, metres, origin at the centre of the scene footprint, ground at z = 0; cameras
 OpenCV (x right, y down, z forward), pixel centres at +0.5.
 """
@@ -51,7 +68,7 @@ import shutil
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -173,11 +190,17 @@ class Recipe:
                                  default_factory=Appearance)
     sfm_align: bool = doc("with sfm: transform the estimated model onto the true frame (similarity "
                           "fit of camera centres) before writing it", True)
+    revisit: int = doc(
+        "visits back to the city after the first (0: the first visit only): each changes one more "
+        "building (raised, re-coloured) and adds revisit_views new photos of it; the earlier photos "
+        "are kept byte for byte (see the module docstring)", 0)
+    revisit_views: int = doc("new photos per visit back, on a ring around its changed building", 8)
 
     @property
     def n_images(self) -> int:
         c = self.capture
-        return c.circles * c.images_per_circle + c.street_views + self.n_offpath
+        return (c.circles * c.images_per_circle + c.street_views + self.n_offpath
+                + self.revisit * self.revisit_views)
 
     @property
     def n_offpath(self) -> int:
@@ -230,6 +253,11 @@ class Recipe:
         need(0 <= a.exposure_stops <= 4, "appearance.exposure_stops", "stops in [0, 4]", a.exposure_stops)
         need(0 <= a.white_balance < 0.5, "appearance.white_balance", "a fraction in [0, 0.5)", a.white_balance)
         need(a.seed >= 0, "appearance.seed", "an integer >= 0", a.seed)
+        need(self.revisit >= 0, "revisit", "a number of visits back >= 0", self.revisit)
+        need(self.revisit_views >= 1, "revisit_views", "a count >= 1", self.revisit_views)
+        n_buildings = self.town.grid ** 2 if self.style == "town" else self.n_buildings
+        need(self.revisit <= n_buildings, "revisit",
+             f"at most the number of buildings ({n_buildings}): each visit back changes one more", self.revisit)
         self._validate_town(need)
 
     def _validate_town(self, need) -> None:
@@ -640,6 +668,100 @@ def _town_buildings(rng, t: Town, half: float) -> tuple[list[tuple], list[tuple]
             placed.append((c, np.array([1.0, 0.0]), h, height))
             boxes.append((c[0], c[1], 1.0, 0.0, h[0], h[1], 0.0, height, 0, len(placed) - 1))
     return placed, boxes
+
+
+# ----------------------------------------------------------------------------------- visits back
+
+#: a visit back raises its building's boxes (a tower and its base with them) by this factor
+REVISIT_RAISE = 1.5
+#: of a visit's new photos, the 0th, 4th, 8th, ... are held out (when eval_every is not 0)
+REVISIT_EVAL_EVERY = 4
+
+
+@dataclass
+class Visit:
+    """A visit back (``recipe.revisit``): the city as it then stands, with building ``building``
+    changed, and the new photos taken of it."""
+
+    number: int
+    building: int
+    city: City
+    cams: list[Camera]
+
+
+def _building_boxes(city: City, b: int) -> np.ndarray:
+    """Indices of building ``b``'s boxes (its base and, if it has one, its tower)."""
+    return np.flatnonzero((city.box_owner == b) & (city.box_kind < 2))
+
+
+def revisit_building(city: City, recipe: Recipe, visit: int, taken: set[int]) -> int:
+    """The building that visit ``visit`` finds changed: of those not changed before, the one whose
+    footprint centre is nearest a hashed point of the middle 60 % of the scene's side."""
+    p = (hash01(recipe.seed, 0x5EE, visit, np.arange(2)) * 2.0 - 1.0) * 0.3 * city.extent
+    base = np.flatnonzero(city.box_kind == 0)
+    free = base[~np.isin(city.box_owner[base], sorted(taken))]
+    d = np.hypot(city.box_c[free, 0] - p[0], city.box_c[free, 1] - p[1])
+    return int(city.box_owner[free[int(np.argmin(d))]])
+
+
+def changed_city(city: City, b: int) -> City:
+    """The city with building ``b`` raised by ``REVISIT_RAISE`` and re-coloured: the wall and roof
+    colours of its palette farthest from its own, and a new window key (window sizes, lights)."""
+    box_z = city.box_z.copy()
+    box_z[_building_boxes(city, b)] *= REVISIT_RAISE
+    bld = {k: v.copy() for k, v in city.bld.items()}
+    for part, palette in (("wall", _TOWN_WALLS if city.style == "town" else _WALLS), ("roof", _ROOFS)):
+        bld[part][b] = palette[int(np.argmax(np.sum((palette - bld[part][b]) ** 2, axis=1)))]
+    bld["key"][b] = int(hash_u32(int(bld["key"][b]), b)[0] >> np.uint32(1))
+    return replace(city, box_z=box_z, bld=bld)
+
+
+def revisit_cameras(city: City, recipe: Recipe, visit: int, b: int) -> list[Camera]:
+    """``revisit_views`` photos of building ``b`` of ``city`` (as it stands after the change): on a
+    ring around it, evenly spaced in azimuth (jittered, with the capture's roll jitter), 35 degrees
+    above the building's mid-height at 1.9 times its size (the larger of its height and footprint
+    diagonal: it fills about half the view), each looking at its centre at mid-height; a view that
+    would stand inside something is lifted above it, as the aerial views are."""
+    rng = np.random.default_rng([recipe.seed, 6, visit])
+    boxes = _building_boxes(city, b)
+    base = boxes[city.box_kind[boxes] == 0][0]
+    top = float(city.box_z[boxes, 1].max())
+    size = max(top, 2.0 * float(np.hypot(*city.box_h[base])))
+    target = np.array([city.box_c[base, 0], city.box_c[base, 1], top / 2])
+    dist, elev = 1.9 * size, math.radians(35.0)
+    fx, fy, cx, cy = intrinsics(recipe)
+    n = recipe.revisit_views
+    phase = rng.uniform(0, 2 * math.pi)
+    cams = []
+    for j in range(n):
+        phi = phase + 2 * math.pi * (j + rng.uniform(-0.25, 0.25)) / n
+        C = target + dist * np.array([math.cos(elev) * math.cos(phi), math.cos(elev) * math.sin(phi),
+                                      math.sin(elev)])
+        for _ in range(100):
+            hit = _inside_any(city, C, 2.0)
+            if hit is None:
+                break
+            C[2] = (city.box_z[hit, 1] if hit >= 0 else city.ell_c[-1 - hit, 2] + city.ell_r[-1 - hit, 2]) + 3.0
+        roll = math.radians(rng.uniform(-1, 1) * recipe.capture.roll_jitter_deg)
+        cams.append(Camera(_look_at(C, target, roll), C, fx, fy, cx, cy, recipe.width, recipe.height))
+    return cams
+
+
+def later_visits(city: City, recipe: Recipe) -> list[Visit]:
+    """The visits back, in order: visit k changes one more building of visit k - 1's city."""
+    visits: list[Visit] = []
+    for k in range(1, recipe.revisit + 1):
+        b = revisit_building(city, recipe, k, {v.building for v in visits})
+        city = changed_city(city, b)
+        visits.append(Visit(k, b, city, revisit_cameras(city, recipe, k, b)))
+    return visits
+
+
+def shows_building(city: City, cam: Camera, b: int) -> bool:
+    """Whether a pixel-centre ray of ``cam`` first hits building ``b`` of ``city``."""
+    _, _, kind, idx, _ = cast(city, cam, 1)
+    hit = idx[kind == BOX]
+    return bool(np.any((city.box_owner[hit] == b) & (city.box_kind[hit] < 2)))
 
 
 # ----------------------------------------------------------------------------------- ray casting
@@ -1297,8 +1419,8 @@ def textured_pixels(image: np.ndarray, ok: np.ndarray, fraction: float) -> np.nd
 
 
 def sample_points(recipe: Recipe, cams: list[Camera], depths: list[np.ndarray], images: list[np.ndarray],
-                  extent: float, n_seed: int):
-    """Surface points from the depth maps of the first ``n_seed`` views with their tracks.
+                  extent: float, seeds: list[int]):
+    """Surface points from the depth maps of the views ``seeds`` (in that order) with their tracks.
 
     Returns (xyz (P, 3), rgb (P, 3) uint8, keypoints per view [(K_i, 2)], tracks [[(view, kp idx)]]).
     The city seeds anywhere on its surfaces within 1.5 x its footprint, the town only on textured
@@ -1313,7 +1435,7 @@ def sample_points(recipe: Recipe, cams: list[Camera], depths: list[np.ndarray], 
     kps: list[list[np.ndarray]] = [[] for _ in cams]
     counts = [0] * len(cams)
     xyz_all, rgb_all, tracks = [], [], []
-    for i in range(n_seed):
+    for i in seeds:
         if per_view == 0:
             break
         cam, depth = cams[i], depths[i]
@@ -1508,7 +1630,23 @@ def recipe_json(recipe: Recipe) -> dict:
         del data["style"], data["town"]
     if not recipe.appearance.on:  # likewise byte-identical to the synth.json before appearance
         del data["appearance"]
+    if not recipe.revisit:  # and to the one before revisits
+        del data["revisit"], data["revisit_views"]
     return data
+
+
+def revisit_record(v: Visit, cities: list[City], cams: list[Camera], names: list[str], visit_of: list[int],
+                   split: list[str]) -> dict:
+    """synth.json's entry of visit back ``v`` (see the module docstring)."""
+    before, boxes = cities[v.number - 1], _building_boxes(v.city, v.building)
+    new = [n for n, k in zip(names, visit_of) if k == v.number]
+    stale = [n for i, (n, k) in enumerate(zip(names, visit_of)) if k < v.number and (
+        shows_building(cities[k], cams[i], v.building) or shows_building(v.city, cams[i], v.building))]
+    return {"visit": v.number, "building": v.building,
+            "center": before.box_c[boxes[before.box_kind[boxes] == 0][0]].tolist(),
+            "height_m": [float(before.box_z[boxes, 1].max()), float(v.city.box_z[boxes, 1].max())],
+            "wall": v.city.bld["wall"][v.building].tolist(), "views": new,
+            "eval": [n for n in new if split[names.index(n)] == "eval"], "stale": stale}
 
 
 def pycolmap_translation(offset: np.ndarray):
@@ -1527,6 +1665,12 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt=None) -> dict:
     t0 = time.perf_counter()
     city = build_city(recipe)
     cams_k = make_cameras(city, recipe)
+    visits = later_visits(city, recipe)
+    visit_of = [0] * len(cams_k)  # the visit each photo is taken on (its city: cities[visit])
+    cities = [city] + [v.city for v in visits]
+    for v in visits:
+        cams_k += [(c, "revisit") for c in v.cams]
+        visit_of += [v.number] * len(v.cams)
     cams = [c for c, _ in cams_k]
     names = [f"{i:04d}.png" for i in range(len(cams))]
     (out / "images").mkdir(parents=True, exist_ok=True)
@@ -1535,7 +1679,8 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt=None) -> dict:
     t1, c1 = time.perf_counter(), time.process_time()
     looks = [photo_appearance(recipe.appearance, i) for i in range(len(cams))] if recipe.appearance.on else None
     for i, (cam, name) in enumerate(zip(cams, names)):
-        rgb, depth = render(city, recipe, cam, None if looks is None else (2.0 ** looks[i][0]) * looks[i][1])
+        rgb, depth = render(cities[visit_of[i]], recipe, cam,
+                            None if looks is None else (2.0 ** looks[i][0]) * looks[i][1])
         write_png(out / "images" / name, rgb)
         np.save(out / "depth" / (Path(name).stem + ".npy"), depth)
         images.append(rgb)
@@ -1543,8 +1688,18 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt=None) -> dict:
     render_s, render_cpu_s = time.perf_counter() - t1, time.process_time() - c1
 
     kinds = [k for _, k in cams_k]
-    split = ["eval" if k == "offpath" or (recipe.eval_every and i % recipe.eval_every == 0) else "train"
-             for i, k in enumerate(kinds)]
+    first = {v: visit_of.index(v) for v in set(visit_of)}  # a visit's first photo
+
+    def held_out(i: int, kind: str) -> bool:
+        if kind == "offpath":
+            return True
+        if not recipe.eval_every:
+            return False
+        if visit_of[i] == 0:
+            return i % recipe.eval_every == 0
+        return (i - first[visit_of[i]]) % REVISIT_EVAL_EVERY == 0
+
+    split = ["eval" if held_out(i, k) else "train" for i, k in enumerate(kinds)]
     true_c2w = {n: c.c2w for n, c in zip(names, cams)}
     offset = georef_offset(recipe)
     sfm_stats = None
@@ -1561,7 +1716,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt=None) -> dict:
               f"{sfm_stats['trans_err_m']['mean']:.3f} m (max {sfm_stats['trans_err_m']['max']:.3f})")
     else:
         xyz, rgb, kps, tracks = sample_points(recipe, cams, depths, images, city.extent,
-                                              len(cams) - recipe.n_offpath)
+                                              [i for i, k in enumerate(kinds) if k != "offpath"])
         rec = build_reconstruction(recipe, cams, names, xyz, rgb, kps, tracks, offset)
         write_model(rec, out / "sparse", recipe.colmap_format)
         n_points = int(rec.num_points3D())
@@ -1578,12 +1733,12 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt=None) -> dict:
         "up": [0.0, 0.0, 1.0],
         "ground_z": 0.0,
         "world_from_source": world_from_source.tolist(),
-        "bounds": city.bounds(),
+        "bounds": cities[-1].bounds(),
         "sun": city.sun.tolist(),
         "camera": {"model": "PINHOLE", "width": recipe.width, "height": recipe.height,
                    "fx": fx, "fy": fy, "cx": cx, "cy": cy},
         "images": [{"name": n, "image_id": i + 1, "depth": f"depth/{Path(n).stem}.npy", "split": s,
-                    "kind": k, "c2w": c.c2w.tolist(),
+                    "kind": k, "c2w": c.c2w.tolist(), **({"visit": visit_of[i]} if visit_of[i] else {}),
                     **({} if looks is None else {"exposure_stops": looks[i][0],
                                                  "white_balance": [float(v) for v in looks[i][1]]})}
                    for i, (n, s, (c, k)) in enumerate(zip(names, split, cams_k))],
@@ -1597,12 +1752,16 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt=None) -> dict:
         meta["sfm"] = sfm_stats
     if recipe.style == "town":
         meta["eval_offpath"] = [n for n, k in zip(names, kinds) if k == "offpath"]
+    if visits:
+        meta["revisit"] = [revisit_record(v, cities, cams, names, visit_of, split) for v in visits]
     write_json(out / "synth.json", meta)
     metrics = {"n_images": len(cams), "n_eval": meta["eval"].__len__(), "n_points3D": n_points,
                "render_s": round(render_s, 3),
                "render_cpu_s": round(render_cpu_s, 3), "wall_s": round(time.perf_counter() - t0, 3)}
     if recipe.style == "town":
         metrics["n_eval_offpath"] = len(meta["eval_offpath"])
+    if visits:
+        metrics["n_revisit_views"] = sum(len(v.cams) for v in visits)
     if sfm_stats is not None:
         metrics.update({"sfm_registered": sfm_stats["registered"],
                         "sfm_rot_err_deg": sfm_stats["rot_err_deg"]["mean"],
