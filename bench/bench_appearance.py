@@ -108,6 +108,22 @@ def table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+def deltas(rows: list[dict]) -> str:
+    """One line per scene: each mode's gain over appearance none."""
+    keys = [("psnr_after", "refine after"), ("psnr_fit_after", "fitted"), ("seam_psnr_after", "seam"),
+            ("seam_psnr_fit_after", "seam fitted"), ("baked_psnr", "baked"), ("baked_psnr_fit", "baked fitted")]
+    out = []
+    for scene in dict.fromkeys(r["scene"] for r in rows):
+        base = next((r for r in rows if r["scene"] == scene and r["mode"] == "none"), None)
+        for r in rows:
+            if base is None or r["scene"] != scene or r is base:
+                continue
+            parts = [f"{label} {r[k] - base[k]:+.2f}" for k, label in keys
+                     if r.get(k) is not None and base.get(k) is not None]
+            out.append(f"- {scene}, {r['mode']} against none (dB): " + ", ".join(parts))
+    return "\n".join(out)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", type=Path, required=True, help="folder for the store, logs and results")
@@ -132,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
             f"through the held-out photo's affine colour transform fitted on the other half of the image "
             f"(docs/design.md §6.9). Seam: refine's pooled PSNR over pixels whose ray crosses two blocks' "
             f"prisms, before and after the joint phase. Compute: the summed task seconds of train_block, "
-            f"refine and bake.\n\n{table(rows)}\n")
+            f"refine and bake.\n\n{table(rows)}\n\n{deltas(rows)}\n")
     print(text)
     if args.write:
         write_section(HEADING, text)

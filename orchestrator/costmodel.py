@@ -48,6 +48,7 @@ import heapq
 import math
 import os
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Iterable
 
 from orchestrator import plan as planmod
@@ -209,15 +210,41 @@ class Capture:
         return float(n_train) * self.width * self.height
 
 
-def capture_for(cfg) -> Capture:
-    """The capture a config implies: the procedural city's own (synth recipe), else the
-    :class:`Capture` defaults (a campus), with the ingest hold-out."""
+def capture_for(cfg, base: Path | None = None) -> Capture:
+    """The capture a config implies: the procedural city's own (synth recipe); a dataset's photos
+    where its folder is here (``base``: the config's folder; their count and the first one's size,
+    from its header); else the :class:`Capture` defaults (a campus). With the ingest hold-out."""
     ev = cfg.ingest.eval_every or 10**9
     if cfg.source.kind == "synth":
         sr = cfg.source.synth
         n = sr.capture.circles * sr.capture.images_per_circle + sr.capture.street_views + sr.revisit * sr.revisit_views
         return Capture(n_images=max(n, 1), width=sr.width, height=sr.height, eval_every=ev)
+    measured = _photos_here(Path(base) / cfg.source.path) if base is not None and cfg.source.path else None
+    if measured is not None:
+        n, w, h = measured
+        return Capture(n_images=n, width=w, height=h, eval_every=ev)
     return dataclasses.replace(Capture(), eval_every=ev)
+
+
+def _photos_here(source: Path) -> tuple[int, int, int] | None:
+    """(count, width, height of the first) of the photos in ``source`` (or its ``images/``), None
+    where there is no folder or no photo OpenImageIO can open."""
+    import OpenImageIO as oiio
+
+    from workers.sfm import photo_extensions
+
+    folder = source / "images" if (source / "images").is_dir() else source
+    if not folder.is_dir():
+        return None
+    exts = photo_extensions()
+    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in exts)
+    for f in files:
+        inp = oiio.ImageInput.open(str(f))
+        if inp is not None:
+            spec = inp.spec()
+            inp.close()
+            return len(files), int(spec.width), int(spec.height)
+    return None
 
 
 # ------------------------------------------------------------------------------ architecture
@@ -593,7 +620,7 @@ def predict(cfg, blocks: list[BlockLoad] | None = None, capture: Capture | None 
     """The prediction for config ``cfg``; ``blocks`` from the partition when it exists, else from
     ``partition.grid`` and ``capture`` (default: :func:`capture_for`); ``plan`` the expanded plan
     (default: :func:`graph_nodes` for these blocks)."""
-    capture = capture or capture_for(cfg)
+    capture = capture or capture_for(cfg, base)
     notes: list[str] = []
     from_grid = blocks is None
     if from_grid:

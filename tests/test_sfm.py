@@ -245,11 +245,15 @@ def test_the_graph_of_kind_images(photos, tmp_path):
     assert node.recipe.matching == "sequential" and node.resources == cfg.resources.sfm
     assert plan.node("ingest").inputs == {"source": "sfm"} and plan.node("ingest").external == {}
     assert [x["what"] for x in plan.left_out] == ["synth"] and str(photos.resolve()) in plan.left_out[0]["reason"]
-    # the cost model without the data: the assumed capture, sfm a CPU stage
+    # the cost model before any stage ran: the photos counted and the first one's size read from the
+    # folder (not the campus it assumes without data), sfm a CPU stage
+    n_photos = len([p for p in (photos / "images").iterdir() if p.suffix != ".txt"])
+    assert costmodel.capture_for(cfg, base) == costmodel.Capture(n_photos, 160, 120, cfg.ingest.eval_every)
+    assert costmodel.capture_for(cfg) == costmodel.Capture(eval_every=cfg.ingest.eval_every)
     pred = costmodel.predict(cfg, base=base)
     s = pred.stage("sfm")
     assert s.tasks == 1 and s.seconds > 0 and s.gpus == 0 and "sequential matching" in s.note
-    assert "sfm" in costmodel.report(pred)
+    assert f"{n_photos} photos" in s.note and "sfm" in costmodel.report(pred)
 
 
 @pytest.mark.parametrize("source, message", [
