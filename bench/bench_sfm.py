@@ -33,7 +33,7 @@ from orchestrator import config as configmod  # noqa: E402
 from orchestrator import plan as planmod  # noqa: E402
 from orchestrator.cli import open_store  # noqa: E402
 
-HEADING = "## Photos alone: structure from motion against the true poses"
+HEADING = "## Photos alone: structure from motion against the true poses, {size}"
 CONFIG = ROOT / "configs" / "toycity.yaml"
 
 
@@ -115,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     mean_i = float(np.mean([v_i[n] for n in common]))
     m = sfm_node["metrics"]
     sets = "".join(f" --set {kv}" for kv in args.set)
-    text = (f"{HEADING}\n\n`python bench/bench_sfm.py --work DIR --size {w}x{h}{sets}` ({cpu_model()}). The demo city at "
+    heading = HEADING.format(size=f"{w}x{h}")
+    text = (f"{heading}\n\n`python bench/bench_sfm.py --work DIR --size {w}x{h}{sets}` ({cpu_model()}). The demo city at "
             f"{w}x{h}: run `{truth}` on its true poses, run `{photos_run}` on its photos alone. SfM registered "
             f"{m['registered']} of {m['n_images']} photos ({m['matching']} matching, {m['n_points3D']} points, "
             f"reprojection error {m['reprojection_error_px']:.2f} px, {m['wall_s']:.1f} s); pose error after a "
@@ -127,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
             + "\n".join(rows) + f"\n| mean | {mean_t:.2f} | {mean_i:.2f} | {mean_i - mean_t:+.2f} |\n")
     print(text)
     if args.write:
-        write_section(HEADING, text)
+        write_section(heading, text)
     return 0
 
 
