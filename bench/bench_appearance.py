@@ -148,7 +148,9 @@ def main(argv: list[str] | None = None) -> int:
             f"through the held-out photo's affine colour transform fitted on the other half of the image "
             f"(docs/design.md §6.9). Seam: refine's pooled PSNR over pixels whose ray crosses two blocks' "
             f"prisms, before and after the joint phase. Compute: the summed task seconds of train_block, "
-            f"refine and bake.\n\n{table(rows)}\n\n{deltas(rows)}\n")
+            f"refine and bake, as the runs measured them (on a machine shared with other work they vary "
+            f"by more than appearance costs: its table is 6 or 12 numbers a photo and one 3 x 4 product a "
+            f"ray).\n\n{table(rows)}\n\n{deltas(rows)}\n")
     print(text)
     if args.write:
         write_section(HEADING, text)
