@@ -225,6 +225,31 @@ def test_depth_is_copied_in_world_units(make_capture, tmp_path):
     np.testing.assert_allclose(got[fin], src[fin] * scene.meta["scale"]["factor"], rtol=1e-6)
 
 
+def test_max_image_size_downscales_photos_intrinsics_and_depth(make_capture, tmp_path):
+    world = aerial_world(seed=6, size=(64, 48))
+    cap = make_capture(world, depth=True)
+    full = ingest_to(cap.path, tmp_path / "full")
+    small = ingest_to(cap.path, tmp_path / "small", max_image_size=16)
+    assert ingest_to(cap.path, tmp_path / "fits", max_image_size=64).cameras[0].image == full.cameras[0].image
+    for a, b in zip(full.cameras, small.cameras):
+        assert (b.width, b.height) == (16, 12) and b.name == a.name and b.image.endswith(".png")
+        K, w, h = a.scaled_K(0.25)  # the same camera, as the full scene scales it
+        np.testing.assert_allclose(b.K, K, rtol=1e-12)
+        np.testing.assert_array_equal(b.c2w, a.c2w)
+        # box filter of the photo, quantized once to the source's 8 bits
+        np.testing.assert_allclose(b.load_image(), a.load_image(0.25), atol=0.5 / 255 + 1e-6)
+        d = a.load_depth()
+        np.testing.assert_array_equal(b.load_depth(), d[2::4, 2::4])
+    # the small photo's pixel (0, 0) covers the full one's 4x4 corner: its ray hits the corner's centre
+    a, b = full.cameras[2], small.cameras[2]
+    o, d = b.rays()
+    p = (o[0, 0] + 7.0 * d[0, 0] - a.center) @ a.c2w[:, :3]
+    np.testing.assert_allclose(p[:2] / p[2] * [a.fx, a.fy] + [a.cx, a.cy], [2.0, 2.0], atol=1e-9)
+    assert small.meta["recipe"]["max_image_size"] == 16
+    with pytest.raises(BadInput, match="max_image_size"):
+        ingest_to(cap.path, tmp_path / "bad", max_image_size=8)
+
+
 # ------------------------------------------------------------------------------ split
 
 
@@ -528,3 +553,31 @@ def test_colmap_binary_walk_knows_every_camera_model(tmp_path):
     rec.write_binary(str(tmp_path))
     for name, what, smallest, end in ingest._COLMAP_BINARY:
         assert ingest._walk_binary(tmp_path / name, what, smallest, end) is None, name
+
+
+@pytest.mark.parametrize("name, fmt, written", [("a.png", "uint16", "a.png"), ("b.jpg", "uint8", "b.jpg.png"),
+                                                 ("c.exr", "float", "c.exr")])
+def test_downscaled_copy_keeps_the_bit_depth(name, fmt, written, tmp_path):
+    import OpenImageIO as oiio
+
+    px = np.random.default_rng(0).random((8, 12, 3)).astype(np.float32)
+    src = tmp_path / name
+    out = oiio.ImageOutput.create(str(src))
+    out.open(str(src), oiio.ImageSpec(12, 8, 3, fmt))
+    out.write_image(px)
+    out.close()
+    (tmp_path / "root").mkdir()
+    rel = ingest.downscale_image(src, tmp_path / "root", name, 6, 4)
+    assert rel == written
+    def read(path):
+        inp = oiio.ImageInput.open(str(path))
+        spec, pixels = inp.spec(), inp.read_image(oiio.FLOAT)
+        inp.close()
+        return pixels, spec
+
+    got, spec = read(tmp_path / "root" / rel)
+    assert spec.format.basetype == {"uint16": oiio.UINT16, "uint8": oiio.UINT8, "float": oiio.FLOAT}[fmt]
+    box = read(src)[0].reshape(4, 2, 6, 2, 3).mean(axis=(1, 3))  # as decoded (jpeg: lossy)
+    np.testing.assert_allclose(got, box, atol={"uint16": 1e-4, "uint8": 0.5 / 255 + 1e-6, "float": 1e-6}[fmt])
+    with pytest.raises(BadInput, match="overwrite"):
+        ingest.downscale_image(src, tmp_path / "root", name, 6, 4)

@@ -129,6 +129,10 @@ class Recipe:
         "explicit eval image names; empty: synth.json's eval names if present, else eval_every", ())
     min_images: int = doc("fewest registered images accepted", 3)
     min_points: int = doc("fewest sparse points accepted", 1)
+    max_image_size: int = doc(
+        "photos whose longer side exceeds this many pixels are downscaled to it (box filter, the "
+        "intrinsics scaled by the exact size ratios; depth maps take the nearest pixel), so SfM sees "
+        "the photos at full resolution and training at this size; 0: every photo as it is", 0)
     frame_from: str | None = doc(
         "keep the world frame of an earlier run of this config (a run id, or latest: its newest "
         "succeeded run) and the block grid of its partition, so new photos do not move them "
@@ -145,6 +149,8 @@ class Recipe:
             raise BadInput(f"min_images: expected >= 3 (fewer cannot span a plane), got {self.min_images}")
         if self.min_points < 1:
             raise BadInput(f"min_points: expected >= 1, got {self.min_points}")
+        if self.max_image_size != 0 and self.max_image_size < 16:
+            raise BadInput(f"max_image_size: expected 0 (keep) or at least 16 pixels, got {self.max_image_size}")
         if self.auto_extent <= 0:
             raise BadInput(f"auto_extent: expected > 0, got {self.auto_extent}")
         if not isinstance(self.scale, str) and self.scale <= 0:
@@ -762,6 +768,48 @@ def _read_pixels(path: Path) -> tuple[np.ndarray, oiio.ImageSpec]:
     return px, spec
 
 
+def fit_size(width: int, height: int, max_size: int) -> tuple[int, int]:
+    """The size a ``width`` x ``height`` photo is trained at: as it is when ``max_size`` is 0 or its
+    longer side fits, else scaled so that the longer side is ``max_size`` (rounded, at least 1).
+
+    >>> fit_size(4000, 3000, 1000), fit_size(640, 480, 0), fit_size(100, 50, 160)
+    ((1000, 750), (640, 480), (100, 50))
+    """
+    if max_size <= 0 or max(width, height) <= max_size:
+        return width, height
+    s = max_size / max(width, height)
+    return max(1, round(width * s)), max(1, round(height * s))
+
+
+def downscale_image(src: Path, root: Path, rel: str, width: int, height: int) -> str:
+    """Write ``src`` resized to ``width`` x ``height`` (box filter over each output pixel's footprint,
+    on the file's encoded values like ``Camera.load_image``) under ``root``; returns its path
+    relative to ``root``: ``rel``, with .png appended unless it ends so, for 8- and 16-bit sources (in
+    that depth), .exr (float) for float ones, so a downscaled photo is never re-encoded lossily."""
+    px, spec = _read_pixels(src)
+    buf = oiio.ImageBuf(np.ascontiguousarray(px))
+    buf = oiio.ImageBufAlgo.resize(buf, "box", roi=oiio.ROI(0, width, 0, height, 0, 1, 0, 3))
+    base = spec.format.basetype
+    fmt, ext = ((oiio.UINT16, ".png") if base == oiio.UINT16 else (oiio.UINT8, ".png")
+                if base in (oiio.UINT8, oiio.INT8) else (oiio.FLOAT, ".exr"))
+    out = rel if PurePosixPath(rel).suffix.lower() == ext else rel + ext
+    if (root / out).exists():
+        raise BadInput(f"{src}: its downscaled copy {out} would overwrite another photo's")
+    if not buf.write(str(root / out), fmt):
+        raise BadInput(f"{src}: cannot write its downscaled copy ({_one_line(buf.geterror())})")
+    return out
+
+
+def nearest_resize(a: np.ndarray, width: int, height: int) -> np.ndarray:
+    """``a`` (H, W) at ``height`` x ``width``: each output pixel centre takes the input pixel it
+    falls in (a depth map is not averaged across an edge)."""
+    if a.shape == (height, width):
+        return a
+    ys = ((np.arange(height) + 0.5) * a.shape[0] / height).astype(int)
+    xs = ((np.arange(width) + 0.5) * a.shape[1] / width).astype(int)
+    return a[np.ix_(ys, xs)]
+
+
 def _check_image_header(path: Path, width: int, height: int, where: str) -> None:
     """Size and channels from the file's header, before any pixel is decoded: a small file can
     claim a huge image (a 1 MB PNG of 20000x20000 decodes to 10 GB in 40 s)."""
@@ -1196,25 +1244,33 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     Pw = norm.points(raw.points) if norm.pinned is None else norm.pinned.snap(norm.points(raw.points))
     q = recipe.robust_quantile
     bounds = {"min": np.quantile(Pw, q, axis=0).tolist(), "max": np.quantile(Pw, 1 - q, axis=0).tolist()}
+    n_downscaled = 0
     with staged(Path(out)) as tmp:
         cams = []
         for i, name in enumerate(raw.names):
-            rel = f"images/{name}"
+            w0, h0 = int(raw.sizes[i, 0]), int(raw.sizes[i, 1])
+            w, h = fit_size(w0, h0, recipe.max_image_size)
+            rel, sha = f"images/{name}", shas[i]
             (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(raw.image_paths[i], tmp / rel)
+            if (w, h) == (w0, h0):
+                shutil.copyfile(raw.image_paths[i], tmp / rel)
+            else:
+                rel = downscale_image(raw.image_paths[i], tmp, rel, w, h)
+                sha = _validate_image(tmp / rel)
+                n_downscaled += 1
             drel = None
             if depths[i] is not None:
                 drel = f"depth/{Path(name).with_suffix('.npy').as_posix()}"
                 (tmp / drel).parent.mkdir(parents=True, exist_ok=True)
                 d = np.load(depths[i], allow_pickle=False).astype(np.float64) * norm.s
-                np.save(tmp / drel, d.astype(np.float32))
-            fx, fy, cx, cy = (float(v) for v in raw.intr[i])
+                np.save(tmp / drel, nearest_resize(d, w, h).astype(np.float32))
+            sx, sy = w / w0, h / h0
+            fx, fy, cx, cy = (float(v) * f for v, f in zip(raw.intr[i], (sx, sy, sx, sy)))
             c2w = np.hstack([Rw[i], Cw[i][:, None]])
             if norm.pinned is not None and name in norm.pinned.c2w:
                 c2w = norm.pinned.c2w[name]  # a photo of the pinned frame keeps its pose bit for bit
-            cams.append(Camera(name=name, width=int(raw.sizes[i, 0]), height=int(raw.sizes[i, 1]),
-                               fx=fx, fy=fy, cx=cx, cy=cy, c2w=c2w,
-                               split=split[i], image=rel, sha256=shas[i], depth=drel, root=tmp))
+            cams.append(Camera(name=name, width=w, height=h, fx=fx, fy=fy, cx=cx, cy=cy, c2w=c2w,
+                               split=split[i], image=rel, sha256=sha, depth=drel, root=tmp))
         # the recipe as its key sees it: frame_from only says where the input frame came from
         meta = {"source": {"format": raw.kind, "model": os.path.relpath(raw.model_file, source),
                            "unregistered_images": raw.unregistered},
@@ -1231,7 +1287,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     return {"n_cameras": len(cams), "n_train": len(cams) - n_eval, "n_eval": n_eval,
             "n_points": int(len(Pw)), "n_depth": sum(d is not None for d in depths),
             "unregistered_images": raw.unregistered, "scale": norm.s, "up_method": norm.up_method,
-            "source_format": raw.kind}
+            "source_format": raw.kind, "downscaled_images": n_downscaled}
 
 
 # ---------------------------------------------------------------------------------------------

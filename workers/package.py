@@ -388,12 +388,14 @@ def _score_view(folder: Path, manifest: dict, blocks: list, fields: dict | None,
     """One held-out view at ``scale``: the baked scene (the viewer's LOD cut) against the photo,
     the un-baked fields under the same rules against the photo and against the bake, and the
     background pixels where the photo sees the footprint (``seen``, full resolution): holes."""
+    from workers.ingest import nearest_resize
+
     K, w, h = cam.scaled_K(scale)
     r = render_view(folder, K, cam.c2w, w, h, manifest, blocks)
     gt = cam.load_image(scale)
     view = {"width": w, "height": h, "blocks": r["blocks"], "psnr": psnr_np(r["rgb"], gt),
             "psnr_fit": psnr_np(_cross_fit_np(r["rgb"], gt), gt)}
-    holes = None if seen is None else _nearest(seen, w, h)
+    holes = None if seen is None else nearest_resize(seen, w, h)
     if holes is not None:
         view["background_px_in_footprint"] = int((holes & (r["alpha"] < 0.5)).sum())
         view["background_px_in_footprint_fields"] = int((holes & (r["alpha_fields"] < 0.5)).sum())
@@ -435,15 +437,6 @@ def footprint_pixels(cam, part) -> np.ndarray | None:
     x1, y1 = lv.origin[0] + lv.nx * lv.cell[0], lv.origin[1] + lv.ny * lv.cell[1]
     return (np.isfinite(depth) & (hit[..., 0] >= lv.origin[0]) & (hit[..., 0] <= x1)
             & (hit[..., 1] >= lv.origin[1]) & (hit[..., 1] <= y1))
-
-
-def _nearest(mask: np.ndarray, w: int, h: int) -> np.ndarray:
-    """``mask`` (H, W) at w x h, each pixel centre taking the full-resolution pixel it falls in."""
-    if mask.shape == (h, w):
-        return mask
-    ys = ((np.arange(h) + 0.5) * mask.shape[0] / h).astype(int)
-    xs = ((np.arange(w) + 0.5) * mask.shape[1] / w).astype(int)
-    return mask[np.ix_(ys, xs)]
 
 
 def _quality(views: list[dict], scale: float) -> dict:
