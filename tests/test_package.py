@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from citymath import baked_render as br
-from workers import bake, package
+from workers import bake, ingest, package
 from workers.common import BadInput
 
 
@@ -280,7 +280,7 @@ def test_footprint_pixels_are_surfaces_inside_the_block_grid():
     seen = package.footprint_pixels(Cam(), part)
     # x = -1.5 and 1.5 fall outside [-1, 1]; the sky (inf) is never a surface
     assert seen.tolist() == [[False, True, False, False], [False, True, True, False]]
-    assert package._nearest(seen, 2, 1).tolist() == [[True, False]]
+    assert ingest.nearest_resize(seen, 2, 1).tolist() == [[True, False]]
     empty = Cam()
     empty.load_depth = lambda: None
     assert package.footprint_pixels(empty, part) is None
