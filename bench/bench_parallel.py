@@ -171,13 +171,14 @@ def constant_colour_psnr(scene: Path, part: Path, blocks: list[str], recipe: dic
     """PSNR of predicting each block's mean training colour on its eval pixels, pooled over the
     blocks as the training logs pool theirs: the level a model must beat to have learned anything."""
     from citymath.metrics import mse_to_psnr
-    from workers import train_block
+    from workers import blockdata, train_block
     from workers.common import parse
 
     se, n = 0.0, 0
     for b in blocks:
         rec = parse(train_block.Recipe, {**recipe, "block": b}, "train")
-        _, rays, evals, _, _ = train_block.load_block(scene, part, b, rec, log=lambda s: None)
+        data = blockdata.gather(scene, part, b, rec, log=lambda s: None)
+        rays, evals = data.rays, data.evals
         mean = rays.pixels.rgb8.float().mean(0) / 255.0
         for v in evals:
             se += float(((v.image[v.mask] - mean) ** 2).sum())

@@ -265,15 +265,15 @@ def cmd_run(args) -> int:
 
 
 def cmd_plan(args) -> int:
-    """Runs the cheap prefix (source, sfm for photos without poses, ingest, partition) in-process to
-    know the blocks, then prints the graph, what sfm registered, and the predicted cost
+    """Runs the cheap prefix (source, sfm for photos without poses, ingest, partition, and every
+    level-0 block's gather) in-process to know the blocks, then prints the graph, which blocks are
+    cached and why the others train, what sfm registered, and the predicted cost
     (orchestrator/costmodel.py). Without the dataset (planning a cluster run from a laptop) the
     blocks come from ``partition.grid`` and nothing is stored."""
     from orchestrator import config, costmodel, plan as planmod
-    from orchestrator.dag import Driver
     from workers import ingest, partition
 
-    cfg, base = config.load(args.config, store=args.store)
+    cfg, base = config.load(args.config, store=args.store, sets=args.set)
     if cfg.source.kind != "synth" and not (base / cfg.source.path).exists():
         blocks, _ = costmodel.blocks_from_grid(cfg, costmodel.capture_for(cfg))
         plan = costmodel.graph_nodes(cfg, blocks, base)
@@ -294,8 +294,10 @@ def cmd_plan(args) -> int:
     run_id = f"plan-{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
     store.begin_run(run_id, {"config": str(Path(args.config).resolve()), "plan": True,
                              "name": cfg.name})
-    plan = planmod.build(cfg, base, frame)
-    driver = Driver(plan, store, lambda node, folder: [], run_id, use_ray=False)
+    # the prefix and every block's data (gather: cheap, no training), so that each train_block's key
+    # is known and the plan can say which blocks are cached and why the others train
+    plan, driver = _driver(cfg, base, store, run_id, use_ray=False, frame=frame,
+                           stages=(planmod.SYNTH, planmod.SFM, planmod.INGEST, planmod.PARTITION, planmod.GATHER))
     try:
         runs = driver.run()
     except BaseException:
@@ -311,9 +313,12 @@ def cmd_plan(args) -> int:
         print(f"error: {failed[0].node.name}: {failed[0].error.splitlines()[0]}", file=sys.stderr)
         return 1
     folder = store.materialize(runs["partition"].digest)
+    plan = planmod.build(cfg, base, frame)
     planmod.expand(cfg, plan, plan.node("partition"), lambda: folder)
     part = partition.Partition.load(folder)
     print(planmod.describe(plan, part.summary()))
+    print()
+    print(_training_lines(cfg, store, plan, runs, pinned=bool(frame)))
     if planmod.SFM in runs:  # photos posed by structure from motion: what it registered and left out
         from workers import sfm
 
@@ -323,6 +328,41 @@ def cmd_plan(args) -> int:
     print()
     print(costmodel.report(costmodel.predict_run(cfg, part, scene, plan=plan)))
     return 0
+
+
+def _training_lines(cfg, store, plan, runs: dict, pinned: bool) -> str:
+    """Per level-0 block: whether its train_block is in the store (its key follows the block's
+    gathered data, docs/design.md §2.7) and, if not, what changed since the newest run of this config
+    that gathered it (``plan.data_changes``)."""
+    from orchestrator import plan as planmod
+    from orchestrator.dag import node_key
+    from orchestrator.store import is_plan_record, run_config_name
+    from workers.blockdata import DATA_JSON
+    from workers.common import read_json
+
+    earlier = [r for r in store.list_runs() if not is_plan_record(r) and r.get("state") == "succeeded"
+               and run_config_name(r) == cfg.name]
+    lines, cached = [], 0
+    trains = [n for n in plan.nodes if n.stage == planmod.TRAIN_BLOCK]
+    for n in trains:
+        g = runs.get(planmod.node_name(planmod.GATHER, n.block))
+        if g is None or not g.digest:
+            lines.append(f"  {n.name:<28} unknown: its data was not gathered")
+            continue
+        if store.get_action(node_key(n, {"data": g.digest})) is not None:
+            cached += 1
+            lines.append(f"  {n.name:<28} cached")
+            continue
+        now = read_json(store.materialize(g.digest) / DATA_JSON, DATA_JSON)
+        before = None
+        for r in reversed(earlier):
+            out = (r.get("nodes", {}).get(g.node.name) or {}).get("outputs")
+            if out:
+                before = read_json(store.materialize(out) / DATA_JSON, DATA_JSON)
+                break
+        lines.append(f"  {n.name:<28} trains: {planmod.data_changes(now, before, pinned)}")
+    head = f"training: {cached} of {len(trains)} blocks cached, {len(trains) - cached} to train"
+    return "\n".join([head, *lines])
 
 
 def cmd_status(args) -> int:
@@ -523,6 +563,8 @@ def main(argv: list[str] | None = None) -> int:
     pl = sub.add_parser("plan", help="print the graph the run would execute")
     pl.add_argument("config")
     pl.add_argument("--store", help=STORE_HELP)
+    pl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config key, as run takes it (plan what that run would do)")
     pl.set_defaults(fn=cmd_plan)
     st = sub.add_parser("status", help="recent runs and their node states")
     st.add_argument("config")

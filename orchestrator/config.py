@@ -66,6 +66,7 @@ class StageResources:
                          "threads)", default_factory=Resources)
     ingest: Resources = doc("ingest", default_factory=Resources)
     partition: Resources = doc("partition", default_factory=Resources)
+    gather: Resources = doc("one block's data cut out of the scene for its training", default_factory=Resources)
     train_block: Resources = doc("one block's training task", default_factory=Resources)
     lod_distill: Resources = doc("one coarse block's distillation task", default_factory=Resources)
     refine: Resources = doc("the joint refinement (one gang-scheduled task)",

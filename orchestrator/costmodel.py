@@ -74,7 +74,7 @@ GPU_GATHERS_PER_S = 4.9e8
 #: measured: the toycity scene's block L0_0_0 (363k rays), default train Recipe (160 gathers per
 #: sample), ``Trainer.train_step`` x 40 with 2048 rays, one thread, timed in process CPU time
 #: (the test machine is shared: wall time would measure the neighbours): 6025 rays per CPU second
-#: with 29.7 kept and 431 candidate samples per ray. Setup (``load_block``) took 3.4 CPU s.
+#: with 29.7 kept and 431 candidate samples per ray. Setup (``workers.blockdata.gather``) took 3.4 CPU s.
 MEASURED_CPU_RAYS_PER_CPU_S = 6025.0
 _TOY_GATHERS_PER_SAMPLE = 160  # default Recipe: 8 levels x 8 corners + 3 planes x 8 levels x 4 corners
 _TOY_SAMPLES_PER_RAY = 29.7
@@ -773,6 +773,14 @@ def _partition_cost(wl: _Workload, node) -> tuple[float, float, float]:
     return secs, host, 0.0
 
 
+def _gather_cost(wl: _Workload, node) -> tuple[float, float, float]:
+    c, n = wl.train[node.block], wl.by_id[node.block].n_rays
+    secs = c["setup_s"] + 2 * 7.0 * n / STORE_BYTES_PER_S  # train_block's set-up, then into the store and out
+    wl.notes_by_stage[node.stage] = (f"the block's training pixels (7 bytes each), sparse depth targets, held-out "
+                                     "views and prior from the scene, into the store")
+    return secs, HOST_RUNTIME_GB * GB + c["rays"], 0.0
+
+
 def _train_block_cost(wl: _Workload, node) -> tuple[float, float, float]:
     c, big = wl.train[node.block], wl.big
     wl.notes_by_stage[node.stage] = (
@@ -846,7 +854,7 @@ def _unmodelled_cost(wl: _Workload, node) -> tuple[float, float, float]:
 
 
 _STAGE_COSTS = {planmod.SYNTH: _synth_cost, planmod.SFM: _sfm_cost, planmod.INGEST: _ingest_cost,
-                planmod.PARTITION: _partition_cost,
+                planmod.PARTITION: _partition_cost, planmod.GATHER: _gather_cost,
                 planmod.TRAIN_BLOCK: _train_block_cost, planmod.LOD_DISTILL: _lod_distill_cost,
                 planmod.REFINE: _refine_cost, planmod.BAKE: _bake_cost, planmod.PACKAGE: _package_cost,
                 planmod.VIEWER_CHECK: _viewer_check_cost}

@@ -19,15 +19,15 @@ from typing import Any, Callable
 
 from orchestrator.config import Config, Resources
 from orchestrator.store import Store, StoreError, is_plan_record, run_config_name
-from workers import viewer_check
+from workers import gather, viewer_check
 from workers.common import BadInput, read_json
 
 VIEWER_DIR = Path(__file__).resolve().parents[1] / "viewer"
 
 #: The stages in pipeline order; each names its module in workers/ and the nodes of that stage.
-STAGES = ("synth", "sfm", "ingest", "partition", "train_block", "lod_distill", "refine", "bake", "package",
-          "viewer_check")
-SYNTH, SFM, INGEST, PARTITION, TRAIN_BLOCK, LOD_DISTILL, REFINE, BAKE, PACKAGE, VIEWER_CHECK = STAGES
+STAGES = ("synth", "sfm", "ingest", "partition", "gather", "train_block", "lod_distill", "refine", "bake",
+          "package", "viewer_check")
+SYNTH, SFM, INGEST, PARTITION, GATHER, TRAIN_BLOCK, LOD_DISTILL, REFINE, BAKE, PACKAGE, VIEWER_CHECK = STAGES
 
 
 def node_name(stage: str, block: str | None = None) -> str:
@@ -232,7 +232,8 @@ def submodel_ref(block: dict, refined: bool) -> str:
 def expand(cfg: Config, plan: Plan, done: Node, folder: Callable[[], Path]) -> list[Node]:
     """Nodes that become known once node ``done`` has produced its artifact (``folder()``).
 
-    After the partition: one train_block per level-0 block, one lod_distill per coarse block (from
+    After the partition: per level-0 block a gather (its data) and a train_block (from that data
+    alone, so a block that new photos do not see keeps its key), one lod_distill per coarse block (from
     its children), refine when blocks meet at seams, one bake per block of every level, package,
     and the browser check of the packaged scene (its input ``viewer`` is the viewer folder, so a
     viewer change reruns the check alone).
@@ -242,11 +243,13 @@ def expand(cfg: Config, plan: Plan, done: Node, folder: Callable[[], Path]) -> l
     part = read_json(folder() / "partition.json", "partition")
     res = cfg.resources
     new: list[Node] = []
-    for b in part["blocks"]:
-        if b["level"] == 0:
-            new.append(Node(node_name(TRAIN_BLOCK, b["id"]), TRAIN_BLOCK,
-                            dataclasses.replace(cfg.train, block=b["id"]),
-                            _scene_inputs(), res.train_block, block=b["id"]))
+    level0 = [b["id"] for b in part["blocks"] if b["level"] == 0]
+    for bid in level0:  # the block's data first, so that its training is keyed by that alone
+        new.append(Node(node_name(GATHER, bid), GATHER, gather.from_train(cfg.train, bid), _scene_inputs(),
+                        res.gather, block=bid))
+    for bid in level0:
+        new.append(Node(node_name(TRAIN_BLOCK, bid), TRAIN_BLOCK, dataclasses.replace(cfg.train, block=bid),
+                        {"data": node_name(GATHER, bid)}, res.train_block, block=bid))
     for n in lod_nodes(part):
         new.append(Node(n["name"], LOD_DISTILL, dataclasses.replace(cfg.lod, block=n["block"]),
                         n["inputs"], res.lod_distill, block=n["block"]))
@@ -274,6 +277,49 @@ def expand(cfg: Config, plan: Plan, done: Node, folder: Callable[[], Path]) -> l
         plan.left_out.append({"what": VIEWER_CHECK, "reason": why})
     plan.nodes.extend(new)
     return new
+
+
+def data_changes(now: dict, before: dict | None, pinned: bool) -> str:
+    """Why a level-0 block's gathered data (``data.json``, docs/architecture.md) differs from an
+    earlier run's (``before``; None: no earlier run gathered it), in words (pure). ``pinned``: this
+    run keeps an earlier frame (``ingest.frame_from``); without it every pose may move.
+
+    >>> cam = lambda n, x=0.0: {"name": n, "c2w": [[1, 0, 0, x], [0, 1, 0, 0], [0, 0, 1, 0]]}
+    >>> data_changes({"cameras": [cam("a"), cam("b"), cam("n1")], "eval_views": []},
+    ...              {"cameras": [cam("a"), cam("b")], "eval_views": []}, True)
+    '1 new photo sees it (n1)'
+    >>> data_changes({"cameras": [cam("a", 1.0)], "eval_views": []}, {"cameras": [cam("a")], "eval_views": []}, False)
+    'every photo moved (1 of 1): the frame is not pinned (ingest.frame_from), so new photos move the frame and the grid'
+    """
+    if before is None:
+        return "no earlier run of this config gathered it"
+    why = []
+    if before.get("block") != now.get("block"):
+        why.append("its cell, z range or local frame moved")
+    for key, what in (("cameras", "photo"), ("eval_views", "held-out photo")):
+        a = {c["name"]: c for c in before.get(key, [])}
+        b = {c["name"]: c for c in now.get(key, [])}
+        new, gone = sorted(set(b) - set(a)), sorted(set(a) - set(b))
+        moved = sorted(n for n in set(a) & set(b) if a[n] != b[n])
+        if new:
+            why.append(f"{len(new)} new {what}{'s' if len(new) > 1 else ''} see{'' if len(new) > 1 else 's'} it "
+                       f"({_names(new)})")
+        if gone:
+            why.append(f"{len(gone)} {what}{'s' if len(gone) > 1 else ''} no longer see{'' if len(gone) > 1 else 's'} "
+                       f"it ({_names(gone)})")
+        if moved and len(moved) == len(a) and not pinned:
+            why.append(f"every {what} moved ({len(moved)} of {len(a)}): the frame is not pinned "
+                       "(ingest.frame_from), so new photos move the frame and the grid")
+        elif moved:
+            why.append(f"{len(moved)} {what}{'s' if len(moved) > 1 else ''} moved ({_names(moved)})")
+    if not why:
+        why.append("the same photos and poses; its pixels, sparse depth targets or prior changed (new sparse "
+                   "points, or photos re-shot under the same names)")
+    return "; ".join(why)
+
+
+def _names(names: list[str], most: int = 4) -> str:
+    return ", ".join(names[:most]) + (f" and {len(names) - most} more" if len(names) > most else "")
 
 
 def source_of(ref: str) -> tuple[str, str]:

@@ -422,11 +422,12 @@ def render_work_precision(submodel: Path, scene: Path, partition: Path, samples:
 
     from workers.common import parse, read_json
     from workers.submodel import load_submodel
-    from workers.train_block import Recipe, load_block
+    from workers.blockdata import gather
+    from workers.train_block import Recipe
 
     meta = read_json(Path(submodel) / "model.json", "model.json")
     recipe = parse(Recipe, meta["recipe"], "model.json recipe")
-    _, _, evals, _, _ = load_block(Path(scene), Path(partition), meta["block"], recipe, log=lambda s: None)
+    evals = gather(Path(scene), Path(partition), meta["block"], recipe, log=lambda s: None).evals
     if not evals:
         return []
     o, d, tmin = (torch.cat(x) for x in zip(*(v.local_rays() for v in evals)))
@@ -471,6 +472,9 @@ def _render_wp_for_run(store, table: dict, nodes_rec: Mapping[str, Any], **kw) -
             continue
         n = nodes_rec[row["node"]]
         ins = {by_digest[d].get("stage"): d for d in (n.get("inputs") or []) if d in by_digest}
+        if planmod.GATHER in ins:  # trained from its gathered data: the scene and partition are the gather's
+            ins = {by_digest[d].get("stage"): d for d in (by_digest[ins[planmod.GATHER]].get("inputs") or [])
+                   if d in by_digest}
         if planmod.INGEST not in ins or planmod.PARTITION not in ins:
             continue
         try:

@@ -318,3 +318,54 @@ def test_frame_from_on_a_users_dataset_is_checked_before_it_is_stored(captures, 
     assert runs["ingest"].state is State.FAILED and runs["ingest"].bad_input
     assert "source coordinates moved" in runs["ingest"].error and "\n" not in runs["ingest"].error
     assert runs["ingest"].attempts == 0  # refused by the preflight, before the task
+
+
+# ------------------------------------------------------------- plan: which blocks train, and why
+
+
+def train_prefix(cfg_path: Path, run_id: str, sets: tuple[str, ...] = ()) -> dict:
+    """The graph through train_block (synth .. gather, train_block) in-process, as a run of the store."""
+    cfg, base = config.load(cfg_path, sets=sets)
+    store = Store(cfg.store.url)
+    plan = planmod.build(cfg, base, planmod.resolve_frame(cfg, store))
+    keep = (planmod.SYNTH, planmod.INGEST, planmod.PARTITION, planmod.GATHER, planmod.TRAIN_BLOCK)
+
+    def expand(node, folder):
+        return [n for n in planmod.expand(cfg, plan, node, folder) if n.stage in keep]
+
+    store.begin_run(run_id, {"config": str(cfg_path), "name": cfg.name})
+    runs = Driver(plan, store, expand, run_id, use_ray=False).run()
+    store.finish_run(run_id, "succeeded")
+    return runs
+
+
+def plan_text(cfg_path: Path, *sets: str, capsys) -> str:
+    from orchestrator import cli
+
+    args = ["plan", str(cfg_path)] + [x for kv in sets for x in ("--set", kv)]
+    assert cli.main(args) == 0
+    return capsys.readouterr().out
+
+
+def test_plan_says_which_blocks_are_cached_and_why_the_others_train(tmp_path, capsys):
+    path = tiny_config(tmp_path, train={"steps": 2, "eval_every": 0, "ckpt_every": 0})
+    first = train_prefix(path, "tiny-20250101-000001-1")
+    trains = sorted(n for n in first if n.startswith("train_block["))
+    assert trains
+    same = plan_text(path, capsys=capsys)
+    assert f"training: {len(trains)} of {len(trains)} blocks cached, 0 to train" in same
+    # a visit back on the pinned frame: the blocks the new photos see train, and the plan names them
+    back = plan_text(path, "source.synth.revisit=1", "ingest.frame_from=latest", capsys=capsys)
+    cfg, _ = config.load(path, sets=("source.synth.revisit=1",))
+    n_old = len(ingest.Scene.load(Store(cfg.store.url).materialize(first["ingest"].digest)).cameras)
+    new = {f"{k:04d}.png" for k in range(n_old, n_old + cfg.source.synth.revisit_views)}
+    lines = {ln.split()[0]: ln for ln in back.splitlines() if ln.startswith("  train_block[")}
+    assert sorted(lines) == trains
+    seen = [n for n, ln in lines.items() if "new photo" in ln]
+    assert seen and all(any(p in lines[n] for p in new) or " more" in lines[n] for n in seen)
+    for n, ln in lines.items():
+        assert ln.split()[1] in ("cached", "trains:")
+    # without the pin the new photos move the frame: every block trains, and the plan says why
+    free = plan_text(path, "source.synth.revisit=1", capsys=capsys)
+    assert f"training: 0 of {len(trains)} blocks cached, {len(trains)} to train" in free
+    assert free.count("the frame is not pinned (ingest.frame_from)") >= len(trains)

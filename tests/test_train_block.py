@@ -13,7 +13,7 @@ import torch
 
 import OpenImageIO  # noqa: F401  (before pycolmap, which the workers import)
 
-from workers import rays, submodel, train_block as tb
+from workers import blockdata, rays, submodel, train_block as tb
 from workers.common import BadInput, FolderCheckpointer, parse
 
 TINY = {
@@ -186,16 +186,16 @@ def test_pixel_rays_are_the_cameras_rays_at_the_masked_pixels(tiny_city):
     from workers.ingest import Scene
 
     scene = Scene.load(tiny_city["scene"])
-    _, block, info = tb.find_block(tiny_city["partition"], "L0_0_0")
+    _, block, _ = blockdata.find_block(tiny_city["partition"], "L0_0_0")
     bm = rays.BlockMasks(tiny_city["partition"], "L0_0_0")
-    masks = {k: bm.get(k, scene.cameras[k]) for k in info.cameras}
-    px = rays.PixelRays.from_masks(scene, info.cameras, masks.get, lambda k: 0.5 + k)
+    masks = {k: bm.get(k, scene.cameras[k]) for k in block.cameras}
+    px = rays.PixelRays.from_masks(scene, block.cameras, masks.get, lambda k: 0.5 + k)
     assert len(px) == sum(int(m.sum()) for m in masks.values()) > 0
     per_pixel = px.pix.element_size() + px.rgb8.shape[1] * px.rgb8.element_size()
     assert per_pixel == 7 and len(px.starts) == len(px.cams) + 1
     rs = px.take(torch.arange(len(px)))
     o_ref, d_ref, c_ref, n_ref = [], [], [], []
-    for k in info.cameras:
+    for k in block.cameras:
         cam, m = scene.cameras[k], masks[k]
         o, d = cam.rays()
         o_ref.append(o[m]), d_ref.append(d[m]), c_ref.append(cam.load_image()[m]), n_ref.append(np.full(m.sum(), 0.5 + k))
@@ -215,7 +215,7 @@ def test_a_pixel_cache_smaller_than_the_block_holds_a_uniform_subset(tiny_city):
     from workers.ingest import Scene
 
     scene = Scene.load(tiny_city["scene"])
-    _, _, info = tb.find_block(tiny_city["partition"], "L0_0_0")
+    _, info, _ = blockdata.find_block(tiny_city["partition"], "L0_0_0")  # info: the partition's block
     bm = rays.BlockMasks(tiny_city["partition"], "L0_0_0")
     masks = {k: bm.get(k, scene.cameras[k]) for k in info.cameras}
     full = rays.PixelRays.from_masks(scene, info.cameras, masks.get, lambda k: 0.0)
@@ -246,9 +246,9 @@ def test_train_block_within_its_pixel_cache(tiny_city):
     """A block with more pixels than its cache trains on the subset; its sparse depth targets are those
     of the held pixels, the same values as with the whole set."""
     whole = _recipe()
-    info, all_rays, *_ = tb.load_block(tiny_city["scene"], tiny_city["partition"], whole.block, whole, log=lambda s: None)
+    all_rays = blockdata.gather(tiny_city["scene"], tiny_city["partition"], whole.block, whole, log=lambda s: None).rays
     small = _recipe(pixel_cache_mb=len(all_rays) // 2 * rays.PIXEL_BYTES / 1e6)
-    _, rs_, *_ = tb.load_block(tiny_city["scene"], tiny_city["partition"], small.block, small, log=lambda s: None)
+    rs_ = blockdata.gather(tiny_city["scene"], tiny_city["partition"], small.block, small, log=lambda s: None).rays
     assert len(rs_) == rays.cache_pixels(small.pixel_cache_mb) < len(all_rays)
     key = lambda r, i: (int(r.pixels.camera_of(torch.tensor([i]))), int(r.pixels.pix[i]))
     whole_depth = {key(all_rays, int(i)): float(v) for i, v in zip(all_rays.depth_idx, all_rays.depth_s)}
@@ -261,8 +261,8 @@ def test_train_block_within_its_pixel_cache(tiny_city):
 
 def test_a_batch_is_the_block_local_ray_with_its_depth_target(tiny_city):
     rec = _recipe()
-    info, rs_, evals, pts, ground = tb.load_block(tiny_city["scene"], tiny_city["partition"], rec.block, rec,
-                                                  log=lambda s: None)
+    data = blockdata.gather(tiny_city["scene"], tiny_city["partition"], rec.block, rec, log=lambda s: None)
+    info, rs_, evals = data.info, data.rays, data.evals
     assert len(rs_.depth_idx) > 0 and bool(torch.all(rs_.depth_idx[1:] > rs_.depth_idx[:-1]))
     idx = torch.cat([rs_.depth_idx[:5], torch.tensor([0, len(rs_) - 1])])
     b = rs_.batch(idx)
@@ -288,7 +288,7 @@ def test_sparse_depth_targets_visibility():
     got = sorted(np.round(t[np.isfinite(t)], 3).tolist())
     assert 5.0 in got and 10.0 not in got and near == pytest.approx(0.8 * 5.0)
     # a height field taller than the segment to a point hides it
-    hf = tb.HeightField(np.array([[2.0, 2.0, 9.0]]), 0.0, 1.5)
+    hf = blockdata.HeightField(np.array([[2.0, 2.0, 9.0]]), 0.0, 1.5)
     t2, _ = rays.sparse_depth_targets(pts[2:], Cam, np.zeros(3), 1.0, hf)
     assert not np.isfinite(t2).any()
 

@@ -19,6 +19,7 @@ import sys
 import tempfile
 import types
 import typing
+import zipfile
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
@@ -572,3 +573,22 @@ class GroupResources:
         import torch
 
         return cls(num_gpus=1.0 if torch.cuda.is_available() else 0.0)
+
+
+class NpzWriter:
+    """A deterministic .npz (fixed timestamps), written one array at a time."""
+
+    def __init__(self, path: Path):
+        self.zf = zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED)
+
+    def add(self, key: str, arr) -> None:
+        import numpy as np
+
+        info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+        info.compress_type = zipfile.ZIP_DEFLATED
+        info.external_attr = 0o644 << 16
+        with self.zf.open(info, "w", force_zip64=True) as f:
+            np.lib.format.write_array(f, np.ascontiguousarray(arr), allow_pickle=False)
+
+    def close(self) -> None:
+        self.zf.close()

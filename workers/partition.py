@@ -54,7 +54,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import math
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -62,8 +61,8 @@ from typing import Literal
 import numpy as np
 
 from citymath.projection import runs_to_mask
-from workers.common import (BadInput, Checkpointer, add_recipe_args, check_inputs, cli_result, describe, doc,
-                            load_recipe, parallel_map, read_json, staged, to_dict, write_json)
+from workers.common import (BadInput, Checkpointer, NpzWriter, add_recipe_args, check_inputs, cli_result, describe,
+                            doc, load_recipe, parallel_map, read_json, staged, to_dict, write_json)
 from workers.ingest import Scene
 
 STAGE = "partition"
@@ -598,23 +597,6 @@ def _grid_desc(recipe: Recipe, lv: Level) -> str:
     return "partition (one block)"
 
 
-class _NpzWriter:
-    """A deterministic .npz (fixed timestamps), written one array at a time."""
-
-    def __init__(self, path: Path):
-        self.zf = zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED)
-
-    def add(self, key: str, arr: np.ndarray) -> None:
-        info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-        info.compress_type = zipfile.ZIP_DEFLATED
-        info.external_attr = 0o644 << 16
-        with self.zf.open(info, "w", force_zip64=True) as f:
-            np.lib.format.write_array(f, np.ascontiguousarray(arr), allow_pickle=False)
-
-    def close(self) -> None:
-        self.zf.close()
-
-
 def _bid(level: int, i: int, j: int) -> str:
     return f"L{level}_{i}_{j}"
 
@@ -865,7 +847,7 @@ def _assign_rays(r: Recipe, cams, cameras: list[int], part: Partition, by_level:
     results = parallel_map(_camera_assignment, [(cams[k], specs, r.far_rays) for k in cameras],
                            _cameras_per_task(cams, n_boxes))
     runs.mkdir()
-    writers = [_NpzWriter(runs / f"{b.id}.npz") for b in blocks]
+    writers = [NpzWriter(runs / f"{b.id}.npz") for b in blocks]
     try:
         for k, per_level in zip(cameras, results):
             cam = cams[k]

@@ -1,6 +1,8 @@
 """Stage ``train_block``: one block's MERF submodel, trained on the block's rays (docs/design.md §7.1, §6).
 
-Inputs: ``scene`` (workers.ingest) and ``partition`` (workers.partition) folders, the block id in
+Inputs: ``data``, the block's gathered data (the ``gather`` stage, ``workers.blockdata``: all that
+trains the block, so this stage's cache key follows it), or, standalone, the ``scene``
+(workers.ingest) and ``partition`` (workers.partition) folders to gather it from; the block id in
 ``recipe.block`` (or the ``block_id`` argument of :func:`run`). Output, the submodel folder:
 
 - ``model.safetensors``: weights only (field, deferred MLP, occupancy grid), for bake/refine/distill;
@@ -41,7 +43,8 @@ Threads: the environment decides (``OMP_NUM_THREADS``, set by Ray from ``num_cpu
 CPUs this process may use); CUDA is used when present. Resources never enter the recipe.
 
 What the training stages share lives in ``workers.submodel`` (the submodel folder, checkpoint
-files, the log, the set-up) and ``workers.rays`` (masks, near bounds, sparse-depth targets); later
+files, the log, the set-up), ``workers.rays`` (masks, near bounds, sparse-depth targets) and
+``workers.blockdata`` (a block's rays, held-out views and geometry prior); later
 stages load this stage's folder with ``workers.submodel.load_submodel``.
 """
 
@@ -57,14 +60,15 @@ import time
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 import torch
 
 from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
                             describe, doc, empty_output, load_recipe, need, num, to_dict, write_json)
-from workers.rays import BlockMasks, PixelRays, RaySet, cache_pixels, check_cache, sparse_depth_targets, to_local
+from workers.blockdata import BlockData, BlockInfo, EvalView, Rays, gather, recipe_fields
+from workers.rays import check_cache
 from workers.submodel import (APPEARANCE_FILE, Heartbeat, Log, adam_tensors, configure, level_schedule, lr_schedule,
                               read_log, read_state, recipe_digest, restore_adam, save_state, write_submodel)
 
@@ -193,253 +197,12 @@ class Recipe:
         return 4.0 / self.samples
 
 
-# ------------------------------------------------------------------------------------------ the data
-
-
-@dataclass
-class BlockInfo:
-    id: str
-    center: np.ndarray  # (3,) float64
-    scale: float
-    cell: list
-    z_range: list
-    cameras: list
-    eval_cameras: list
-
-
-@dataclass
-class Batch:
-    """A batch of training rays in the block-local frame."""
-
-    origins: torch.Tensor  # (n, 3) float32
-    dirs: torch.Tensor  # (n, 3) float32, unit
-    rgb: torch.Tensor  # (n, 3) float32
-    depth_s: torch.Tensor  # (n,) float32 contracted arc length of a sparse point, NaN where none
-    t_min: torch.Tensor  # (n,) float32 near bound of the ray's camera (block-local distance)
-    slot: torch.Tensor  # (n,) int64 the ray's camera (index into the block's training cameras)
-
-
-def local_rays(rs: RaySet, center: np.ndarray, scale: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """World rays -> block-local float32 origins, unit directions and near bounds (the float64
-    subtraction first, docs/design.md §3.2)."""
-    from citymath.composite import world_to_local
-
-    o = world_to_local(rs.o, center, scale)
-    d = rs.d.float()
-    return o, d / d.norm(dim=-1, keepdim=True), (rs.near * scale).float()
-
-
-class Rays:
-    """The block's training pixels (rays on demand, ``workers.rays.PixelRays``) and the sparse
-    depth targets of the few that have one (ray index -> contracted arc length)."""
-
-    def __init__(self, pixels: PixelRays, center: np.ndarray, scale: float, depth_idx: torch.Tensor,
-                 depth_s: torch.Tensor):
-        self.pixels, self.center, self.scale = pixels, center, scale
-        self.depth_idx, self.depth_s = depth_idx, depth_s  # sorted int64, float32
-
-    def __len__(self) -> int:
-        return len(self.pixels)
-
-    def depth_of(self, idx: torch.Tensor) -> torch.Tensor:
-        if len(self.depth_idx) == 0:
-            return torch.full((len(idx),), float("nan"))
-        pos = torch.searchsorted(self.depth_idx, idx).clamp(max=len(self.depth_idx) - 1)
-        return torch.where(self.depth_idx[pos] == idx, self.depth_s[pos], torch.tensor(float("nan")))
-
-    def batch(self, idx: torch.Tensor) -> Batch:
-        rs = self.pixels.take(idx)
-        o, d, t_min = local_rays(rs, self.center, self.scale)
-        return Batch(o, d, rs.rgb, self.depth_of(idx), t_min, self.pixels.camera_of(idx.long()))
-
-
-@dataclass
-class EvalView:
-    name: str
-    image: torch.Tensor  # (H, W, 3)
-    mask: torch.Tensor  # (H, W) bool
-    pixels: PixelRays  # the masked pixels, rays on demand
-    center: np.ndarray
-    scale: float
-
-    def local_rays(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Block-local float32 origins, unit directions and near bounds of the masked pixels."""
-        return local_rays(self.pixels.take(torch.arange(len(self.pixels))), self.center, self.scale)
-
-
-def _attr(obj: Any, name: str, default: Any = None) -> Any:
-    if isinstance(obj, dict):
-        return obj.get(name, default)
-    return getattr(obj, name, default)
-
-
-def find_block(partition_dir: Path, block_id: str):
-    """(Partition object, the block) from a partition folder (BadInput naming the id otherwise)."""
-    from workers.partition import Partition
-
-    part = Partition.load(partition_dir)
-    blocks = list(_attr(part, "blocks", []))
-    for b in blocks:
-        if str(_attr(b, "id")) == block_id:
-            info = BlockInfo(id=block_id, center=np.asarray(_attr(b, "center"), dtype=np.float64).reshape(3),
-                             scale=float(_attr(b, "scale")), cell=list(_attr(b, "cell")),
-                             z_range=list(_attr(b, "z_range")), cameras=[int(c) for c in _attr(b, "cameras")],
-                             eval_cameras=[int(c) for c in (_attr(b, "eval_cameras") or [])])
-            return part, b, info
-    known = ", ".join(str(_attr(b, "id")) for b in blocks)
-    raise BadInput(f"{Path(partition_dir) / 'partition.json'}: block {block_id!r} not found (blocks: {known})")
-
-
-def _camera(cams: list, ci: int, partition_dir: Path, block_id: str):
-    if not 0 <= ci < len(cams):
-        raise BadInput(f"{Path(partition_dir) / 'partition.json'}: block {block_id!r} names camera {ci}, "
-                       f"the scene has {len(cams)}")
-    return cams[ci]
-
-
-def load_block(scene_dir: Path, partition_dir: Path, block_id: str, recipe: Recipe, log=print):
-    """Everything training needs, in the block-local frame."""
-    from citymath.sampling import contracted_distance, ray_segments
-    from workers.ingest import Scene
-
-    scene = Scene.load(scene_dir)
-    part, block, info = find_block(partition_dir, block_id)
-    masks = BlockMasks(partition_dir, block_id)
-    pts_local = to_local(scene.points, info.center, info.scale) if len(scene.points) else np.zeros((0, 3))
-    ground_local = (float(scene.ground_z) - info.center[2]) * info.scale
-    core_cell = 4.0 / recipe.occupancy_resolution
-    heights = HeightField(pts_local, ground_local, 2 * core_cell)
-    cams = scene.cameras
-    near_of, depth_at = {}, {}  # per camera: near bound, (sorted pixel index, distance) of its sparse depth
-    for ci in info.cameras:
-        cam = _camera(cams, ci, partition_dir, block_id)
-        m = masks.get(ci, cam).reshape(-1)
-        if not m.any():
-            continue
-        dep, near = sparse_depth_targets(pts_local, cam, info.center, info.scale, heights, clearance=core_cell)
-        near_of[ci] = near / info.scale
-        flat = np.flatnonzero(m & np.isfinite(dep.reshape(-1)))
-        depth_at[ci] = (flat, dep.reshape(-1)[flat])
-    if not near_of:
-        raise BadInput(f"{masks.path}: block {block_id!r} has no training pixels")
-    pixels = PixelRays.from_masks(scene, list(near_of), lambda k: masks.get(k, cams[k]), near_of.__getitem__,
-                                  limit=cache_pixels(recipe.pixel_cache_mb), seed=recipe.seed)
-    dep_idx, dep_t = [], []
-    for a, ci in enumerate(near_of):  # the held pixels that have a sparse depth target (slot a: camera ci)
-        flat, t = depth_at[ci]
-        where, ok = pixels.find(a, flat)
-        dep_idx.append(where)
-        dep_t.append(t[ok])
-    idx = torch.from_numpy(np.concatenate(dep_idx).astype(np.int64))
-    depth_s = torch.zeros(len(idx))
-    if len(idx):
-        o, d, t_min = local_rays(pixels.take(idx), info.center, info.scale)
-        segs = ray_segments(o, d, t_min)
-        depth_s = contracted_distance(segs, torch.from_numpy(np.concatenate(dep_t))).float()
-    rays = Rays(pixels, info.center, info.scale, idx, depth_s)
-
-    evals = []
-    for ci in info.eval_cameras:
-        cam = _camera(cams, ci, partition_dir, block_id)
-        m = masks.get(ci, cam)
-        if m.sum() < 16:
-            continue
-        _, near = sparse_depth_targets(pts_local, cam, info.center, info.scale, heights, clearance=core_cell)
-        px = PixelRays.from_masks(scene, [ci], lambda k: m, lambda k: near / info.scale)
-        evals.append(EvalView(cam.name, torch.from_numpy(cam.load_image()).float(), torch.from_numpy(m), px,
-                              info.center, info.scale))
-    log(f"block {block_id}: {len(rays)} training rays from {len(near_of)} views, "
-        f"{len(idx)} with sparse depth; {len(evals)} eval views; {len(pts_local)} points")
-    return info, rays, evals, pts_local, ground_local
-
-
-# ------------------------------------------------------------------------------- the geometry prior
-
-
-class HeightField:
-    """Max height of the sparse points over a horizontal grid (block-local units): each column holds
-    the highest point within ``radius``; columns with none within 3 ``radius`` hold the ground.
-    ``lookup(xy)`` (..., 2) -> (...,); outside the points' extent: the ground."""
-
-    def __init__(self, points_local: np.ndarray, ground: float, radius: float):
-        self.ground = float(ground)
-        pts = torch.from_numpy(np.asarray(points_local, dtype=np.float64)).reshape(-1, 3)
-        self.empty = len(pts) == 0
-        self.cell = max(radius / 2, 1e-4)
-        if self.empty:
-            return
-        cell = self.cell
-        self.lo = pts[:, :2].min(0).values - 4 * radius
-        hi = pts[:, :2].max(0).values + 4 * radius
-        self.n = ((hi - self.lo) / cell).ceil().long().clamp(min=1, max=4096)
-        n0, n1 = int(self.n[0]), int(self.n[1])
-        ij = torch.minimum(((pts[:, :2] - self.lo) / cell).floor().long().clamp(min=0), self.n - 1)
-        hf = torch.full((n0 * n1,), -math.inf, dtype=torch.float64)
-        hf.scatter_reduce_(0, ij[:, 0] * n1 + ij[:, 1], pts[:, 2], reduce="amax")
-        hf = hf.view(1, 1, n0, n1)
-        k = 2 * int(math.ceil(radius / cell)) + 1
-        hf1 = torch.nn.functional.max_pool2d(hf, k, stride=1, padding=k // 2)
-        hf3 = torch.nn.functional.max_pool2d(hf, 3 * (k // 2) * 2 + 1, stride=1, padding=3 * (k // 2))
-        hf = torch.where(torch.isfinite(hf1), hf1, hf3)[0, 0]
-        hf = torch.where(torch.isfinite(hf), hf, torch.full_like(hf, self.ground))
-        self.h = torch.maximum(hf, torch.full_like(hf, self.ground))
-
-    def lookup(self, xy: torch.Tensor) -> torch.Tensor:
-        xy = xy.double()
-        if self.empty:
-            return torch.full(xy.shape[:-1], self.ground, dtype=torch.float64)
-        ij = ((xy - self.lo) / self.cell).floor().long()
-        inside = ((ij >= 0) & (ij < self.n)).all(-1)
-        ij = torch.minimum(ij.clamp(min=0), self.n - 1)
-        h = self.h[ij[..., 0], ij[..., 1]]
-        return torch.where(inside, h, torch.full_like(h, self.ground))
-
-
-def geometry_prior(occ, points_local: np.ndarray, ground_local: float, margin: float, radius: float) -> torch.Tensor:
-    """Prior occupancy (R^3 bool): the slab between the ground and the points' height field (+margin),
-    the dilated points and the sky: the outermost cells above the ground. The shell under the ground
-    stays out: seeded, the fields paint the ground onto the far side of the earth, far behind the
-    blocks, and the composite of the blocks turns to holes (docs/benchmarks.md, "Fidelity of
-    independently trained blocks"). ``margin`` and ``radius`` are block-local lengths."""
-    from citymath.contraction import contract, uncontract
-
-    r = occ.resolution
-    dev = occ.device
-    pts = torch.from_numpy(np.asarray(points_local, dtype=np.float64)).reshape(-1, 3)
-    hf = HeightField(points_local, ground_local, radius)
-    # world z and height-field top at the (R+1)^3 cell corners, reduced over each cell's 8 corners
-    ax = torch.linspace(-2.0, 2.0, r + 1, dtype=torch.float64).clamp(-2 + 1e-9, 2 - 1e-9)
-    zc = torch.empty(r + 1, r + 1, r + 1, dtype=torch.float64)
-    hc = torch.empty_like(zc)
-    gy, gz = torch.meshgrid(ax, ax, indexing="ij")
-    for i in range(r + 1):
-        c = torch.stack([torch.full_like(gy, float(ax[i])), gy, gz], dim=-1).view(-1, 3)
-        x = uncontract(c)
-        zc[i] = x[:, 2].view(r + 1, r + 1)
-        hc[i] = hf.lookup(x[:, :2]).view(r + 1, r + 1)
-    pool = torch.nn.functional.max_pool3d
-    zmax = pool(zc[None, None], 2, stride=1)[0, 0]
-    zmin = -pool(-zc[None, None], 2, stride=1)[0, 0]
-    top = pool(hc[None, None], 2, stride=1)[0, 0] + margin
-    above = zmax >= ground_local - margin
-    prior = (above & (zmin <= top)).view(r, r, r)
-    # the dilated points and the sky shell
-    occ_pts = torch.zeros(r ** 3, dtype=torch.float32)
-    if len(pts):
-        occ_pts[occ.cell_index(contract(pts).float())] = 1.0
-    occ_pts = torch.nn.functional.max_pool3d(occ_pts.view(1, 1, r, r, r), 3, stride=1, padding=1).view(r, r, r) > 0
-    ax = torch.arange(r)
-    edge = (ax < 1) | (ax >= r - 1)
-    shell = (edge[:, None, None] | edge[None, :, None] | edge[None, None, :]) & above.view(r, r, r)
-    return (prior | occ_pts | shell).to(dev)
-
-
 # ------------------------------------------------------------------------------------ the trainer
 
 
 class Trainer:
-    def __init__(self, recipe: Recipe, info: BlockInfo, rays: Rays, evals: list[EvalView],
-                 points_local: np.ndarray, ground_local: float, device: torch.device, log=print):
+    def __init__(self, recipe: Recipe, info: BlockInfo, rays: Rays, evals: list[EvalView], prior: torch.Tensor,
+                 device: torch.device, log=print):
         from citymath.field import SubModel
 
         self.recipe = recipe
@@ -452,9 +215,7 @@ class Trainer:
         meta = {"block": info.id, "center": [float(v) for v in info.center], "scale": info.scale}
         self.model = SubModel(recipe.field_config(), recipe.occupancy_resolution, recipe.step_size,
                               recipe.occupancy_threshold, meta=meta).to(device)
-        core_cell = 2.0 / (recipe.occupancy_resolution / 2)  # occupancy cell size in the core cube
-        prior = geometry_prior(self.model.occupancy, points_local, ground_local,
-                               recipe.prior_margin * core_cell, recipe.prior_radius * core_cell)
+        prior = prior.to(device)
         self.model.occupancy.set_prior(prior, prior)
         self.prior = prior
         self.rays = rays
@@ -675,6 +436,24 @@ class Trainer:
 # ---------------------------------------------------------------------------------------------- run
 
 
+def load_data(recipe: Recipe, inputs: dict[str, Path], log=print) -> BlockData:
+    """The block's data: input ``data``, a gathered folder (the ``gather`` stage, which the
+    orchestrator runs so that this stage's key follows the block's data alone), or gathered here from
+    inputs ``scene`` and ``partition`` (standalone). The same data either way, bit for bit."""
+    if "data" in inputs:
+        check_inputs(inputs, "train_block", ["data"])
+        data = BlockData.load(Path(inputs["data"]))
+        if data.info.id != recipe.block:
+            raise BadInput(f"{Path(inputs['data'])}: data of block {data.info.id!r}, expected {recipe.block!r}")
+        want = recipe_fields(recipe)
+        diff = [f"{k} {data.recipe.get(k)!r} (recipe: {v!r})" for k, v in want.items() if data.recipe.get(k) != v]
+        if diff:
+            raise BadInput(f"{Path(inputs['data'])}: gathered with another recipe: {', '.join(diff)}")
+        return data
+    check_inputs(inputs, "train_block", ["scene", "partition"])
+    return gather(Path(inputs["scene"]), Path(inputs["partition"]), recipe.block, recipe, log)
+
+
 def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer | None = None,
         block_id: str | None = None, log=None) -> dict:
     """Train one block (see the module doc). Returns the final metrics."""
@@ -684,15 +463,14 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
         recipe = dataclasses.replace(recipe, block=block_id)
     if not recipe.block:
         raise BadInput("block: required (the id of the block to train)")
-    check_inputs(inputs, "train_block", ["scene", "partition"])
+    log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+    t_start = time.perf_counter()
+    data = load_data(recipe, inputs, log)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    log = log or (lambda s: print(s, file=sys.stderr, flush=True))
     threads, device = configure()
-    t_start = time.perf_counter()
-    info, rays, evals, pts, ground = load_block(Path(inputs["scene"]), Path(inputs["partition"]), recipe.block,
-                                                recipe, log)
-    trainer = Trainer(recipe, info, rays, evals, pts, ground, device, log)
+    info, rays, evals = data.info, data.rays, data.evals
+    trainer = Trainer(recipe, info, rays, evals, data.prior, device, log)
     resumed = False
     if ckpt is not None:
         latest = ckpt.latest()
@@ -781,8 +559,10 @@ def main(argv: list[str] | None = None) -> int:
         description="Train one block's MERF submodel without Ray.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="recipe keys (YAML mapping, optionally under a 'train' key):\n" + describe(Recipe, "  "))
-    ap.add_argument("--scene", required=True, type=Path, help="scene folder (workers.ingest)")
-    ap.add_argument("--partition", required=True, type=Path, help="partition folder (workers.partition)")
+    ap.add_argument("--scene", type=Path, help="scene folder (workers.ingest)")
+    ap.add_argument("--partition", type=Path, help="partition folder (workers.partition)")
+    ap.add_argument("--data", type=Path, help="the block's gathered data (python -m workers.gather), instead of "
+                                              "--scene and --partition")
     ap.add_argument("--block", required=True, help="block id")
     ap.add_argument("--out", required=True, type=Path, help="output submodel folder (created; must be empty)")
     add_recipe_args(ap, "train")
@@ -796,7 +576,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.threads:
             os.environ["OMP_NUM_THREADS"] = str(args.threads)
         ck = FolderCheckpointer(args.ckpt) if args.ckpt else None
-        return run(recipe, {"scene": args.scene, "partition": args.partition}, out, ck)
+        if (args.data is None) == (args.scene is None or args.partition is None):
+            raise BadInput("give --data, or --scene and --partition")
+        inputs = {"data": args.data} if args.data else {"scene": args.scene, "partition": args.partition}
+        return run(recipe, inputs, out, ck)
 
     return cli_result(body)
 

@@ -1,0 +1,120 @@
+"""A block's gathered data (workers.blockdata, stage workers.gather): what train_block reads, saved
+bit for bit, and unchanged by a photo that does not see the block."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import OpenImageIO  # noqa: F401  (before pycolmap, which the workers import)
+
+from test_train_block import TINY, make_city
+from orchestrator.dag import tree_digest
+from workers import blockdata, gather, partition, train_block as tb
+from workers.common import BadInput, parse
+from workers.ingest import Scene
+
+
+@pytest.fixture(scope="module")
+def city(tmp_path_factory):
+    return make_city(tmp_path_factory.mktemp("blockdata"))
+
+
+def recipe(**kw) -> tb.Recipe:
+    return parse(tb.Recipe, {**TINY, "block": "L0_0_0", "steps": 6, "eval_every": 3, "ckpt_every": 0, **kw})
+
+
+def gathered(city, out: Path, block: str = "L0_0_0", **kw) -> Path:
+    gather.run(gather.from_train(recipe(**kw), block), {"scene": city["scene"], "partition": city["partition"]}, out)
+    return out
+
+
+def test_saved_data_is_the_gathered_data_bit_for_bit(city, tmp_path):
+    rec = recipe()
+    a = blockdata.gather(city["scene"], city["partition"], "L0_0_0", rec, log=lambda s: None)
+    b = blockdata.BlockData.load(gathered(city, tmp_path / "d"))
+    assert b.info.id == a.info.id and np.array_equal(b.info.center, a.info.center) and b.info.scale == a.info.scale
+    assert b.ground_local == a.ground_local and torch.equal(b.prior, a.prior) and a.prior.any()
+    pa, pb = a.rays.pixels, b.rays.pixels
+    for k in ("starts", "pix", "rgb8", "near", "intr", "pose", "width"):
+        assert torch.equal(getattr(pa, k), getattr(pb, k)), k
+    assert torch.equal(a.rays.depth_idx, b.rays.depth_idx) and torch.equal(a.rays.depth_s, b.rays.depth_s)
+    assert [c.name for c in pa.cams] == [c.name for c in pb.cams]
+    idx = torch.arange(0, len(a.rays), 7)
+    ra, rb = a.rays.batch(idx), b.rays.batch(idx)
+    for f in dataclasses.fields(ra):  # bit for bit (the depth targets are NaN where a ray has none)
+        torch.testing.assert_close(getattr(ra, f.name), getattr(rb, f.name), rtol=0, atol=0, equal_nan=True)
+    assert len(a.evals) == len(b.evals) > 0
+    for va, vb in zip(a.evals, b.evals):
+        assert va.name == vb.name and torch.equal(va.image, vb.image) and torch.equal(va.mask, vb.mask)
+        assert all(torch.equal(x, y) for x, y in zip(va.local_rays(), vb.local_rays()))
+    # deterministic bytes: gathering again gives the same tree
+    assert tree_digest(gathered(city, tmp_path / "again")) == tree_digest(tmp_path / "d")
+
+
+def test_training_from_the_gathered_data_is_training_from_the_scene(city, tmp_path, monkeypatch):
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        rec = recipe()
+        tb.run(rec, {"scene": city["scene"], "partition": city["partition"]}, tmp_path / "direct")
+        tb.run(rec, {"data": gathered(city, tmp_path / "d")}, tmp_path / "via")
+    finally:
+        torch.set_num_threads(n)
+    assert (tmp_path / "direct" / "model.safetensors").read_bytes() == (tmp_path / "via" / "model.safetensors").read_bytes()
+    ma, mb = (json.loads((tmp_path / d / "model.json").read_text())["metrics"] for d in ("direct", "via"))
+    assert ma["psnr"] == mb["psnr"] and ma["train_rays"] == mb["train_rays"]
+
+
+def test_data_of_another_block_or_recipe_is_refused(city, tmp_path):
+    d = gathered(city, tmp_path / "d")
+    with pytest.raises(BadInput, match="data of block 'L0_0_0', expected 'L0_1_0'"):
+        tb.load_data(recipe(block="L0_1_0"), {"data": d})
+    with pytest.raises(BadInput, match="gathered with another recipe: occupancy_resolution 32 .recipe: 64."):
+        tb.load_data(recipe(occupancy_resolution=64), {"data": d})
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "data.json").write_text(json.dumps({"format": "cityweb.block_data/1"}))
+    with pytest.raises(BadInput, match="data.npz: not a block's data"):
+        blockdata.BlockData.load(tmp_path / "bad")
+    assert gather.main(["--scene", str(city["scene"]), "--partition", str(city["partition"]), "--block", "L9_9_9",
+                        "--out", str(tmp_path / "none")]) == 2
+
+
+def _block_boxes(part_dir: Path) -> dict[str, list]:
+    return {b["id"]: b for b in json.loads((part_dir / "partition.json").read_text())["blocks"] if b["level"] == 0}
+
+
+def test_a_photo_that_does_not_see_a_block_leaves_its_data_byte_identical(city, tmp_path):
+    """A new low photo looking straight down onto one block, named to sort among the old photos (so
+    every later camera index shifts), on the pinned grid: the other block's data is the same bytes,
+    the seen block's is not."""
+    scene = Scene.load(city["scene"])
+    blocks = _block_boxes(city["partition"])
+    seen = "L0_1_0" if "L0_1_0" in blocks else sorted(blocks)[-1]
+    other = next(b for b in sorted(blocks) if b != seen)
+    x0, x1, y0, y1 = blocks[seen]["cell"]
+    old = scene.cameras[3]
+    R = np.diag([1.0, -1.0, -1.0])  # looking down, image x along world x
+    centre = [(x0 + x1) / 2, (y0 + y1) / 2, 12.0]
+    new = dataclasses.replace(old, name=old.name.replace(".", "a."), c2w=np.hstack([R, np.array(centre)[:, None]]),
+                              split="train", fx=old.fx * 3, fy=old.fy * 3)
+    scene.cameras.insert(4, new)
+    # in the first scene's frame, as ingest with that scene as its frame records it
+    scene.meta["frame"] = {"scene_sha256": hashlib.sha256((city["scene"] / "scene.json").read_bytes()).hexdigest()}
+    scene.save(tmp_path / "scene2")
+    part_rec = parse(partition.Recipe, {"grid": [2, 1], "min_cameras": 2, "min_rays_per_camera": 16})
+    partition.run(part_rec, {"scene": tmp_path / "scene2", "grid": city["partition"]}, tmp_path / "part2")
+    city2 = {"scene": tmp_path / "scene2", "partition": tmp_path / "part2"}
+    b2 = _block_boxes(tmp_path / "part2")
+    names2 = [c.name for c in Scene.load(tmp_path / "scene2").cameras]
+    assert new.name in [names2[k] for k in b2[seen]["cameras"]]
+    assert new.name not in [names2[k] for k in b2[other]["cameras"] + b2[other].get("eval_cameras", [])]
+    assert tree_digest(gathered(city, tmp_path / "o1", other)) == tree_digest(gathered(city2, tmp_path / "o2", other))
+    assert tree_digest(gathered(city, tmp_path / "s1", seen)) != tree_digest(gathered(city2, tmp_path / "s2", seen))
