@@ -92,6 +92,7 @@ def _driver(cfg, base, store, run_id, use_ray, progress=None, prior=None, stages
     from orchestrator.dag import Driver
 
     plan = planmod.build(cfg, base, frame)
+    plan.warm = planmod.resolve_warm(cfg, store)
 
     def expand(node, folder):
         new = planmod.expand(cfg, plan, node, folder)
@@ -314,6 +315,7 @@ def cmd_plan(args) -> int:
         return 1
     folder = store.materialize(runs["partition"].digest)
     plan = planmod.build(cfg, base, frame)
+    plan.warm = planmod.resolve_warm(cfg, store)
     planmod.expand(cfg, plan, plan.node("partition"), lambda: folder)
     part = partition.Partition.load(folder)
     print(planmod.describe(plan, part.summary()))
@@ -360,7 +362,9 @@ def _training_lines(cfg, store, plan, runs: dict, pinned: bool) -> str:
             if out:
                 before = read_json(store.materialize(out) / DATA_JSON, DATA_JSON)
                 break
-        lines.append(f"  {n.name:<28} trains: {planmod.data_changes(now, before, pinned)}")
+        how = (f" (warm: from {n.warm.node}@{n.warm.run_id}, {n.recipe.warm_steps} steps)" if n.warm is not None
+               else "")
+        lines.append(f"  {n.name:<28} trains{how}: {planmod.data_changes(now, before, pinned)}")
     head = f"training: {cached} of {len(trains)} blocks cached, {len(trains) - cached} to train"
     return "\n".join([head, *lines])
 

@@ -776,7 +776,7 @@ def _partition_cost(wl: _Workload, node) -> tuple[float, float, float]:
 def _gather_cost(wl: _Workload, node) -> tuple[float, float, float]:
     c, n = wl.train[node.block], wl.by_id[node.block].n_rays
     secs = c["setup_s"] + 2 * 7.0 * n / STORE_BYTES_PER_S  # train_block's set-up, then into the store and out
-    wl.notes_by_stage[node.stage] = (f"the block's training pixels (7 bytes each), sparse depth targets, held-out "
+    wl.notes_by_stage[node.stage] = ("the block's training pixels (7 bytes each), sparse depth targets, held-out "
                                      "views and prior from the scene, into the store")
     return secs, HOST_RUNTIME_GB * GB + c["rays"], 0.0
 

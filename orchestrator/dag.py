@@ -25,7 +25,7 @@ from typing import Any, Callable
 
 from orchestrator import monitor
 from orchestrator.hashing import hash_struct, stage_key
-from orchestrator.plan import Node, Plan, source_of
+from orchestrator.plan import Node, Plan, source_of, warm_node
 from orchestrator.store import Fenced, Store, StoreError, hash_tree
 from orchestrator.usage import PeakMemory
 from workers.common import PEAK_KEY, BadInput, GroupResources, key_dict, parse, to_dict, workers_of
@@ -320,6 +320,12 @@ class Driver:
         inputs = self._inputs(r)
         if r.key is None:
             r.key = node_key(r.node, {k: _keyed(v) for k, v in inputs.items()})
+            if r.node.warm is not None and self.store.get_action(r.key) is None:
+                # its own key missed and an earlier submodel of the block is stored: train from that
+                # (train.warm_start, docs/design.md §2.7), keyed by it
+                r.node = warm_node(r.node)
+                inputs = self._inputs(r)
+                r.key = node_key(r.node, {k: _keyed(v) for k, v in inputs.items()})
         hit = self.store.get_action(r.key)
         if hit is not None:
             self._awaiting.pop(r.node.name, None)

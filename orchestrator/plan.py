@@ -60,12 +60,14 @@ class Node:
     block: str | None = None
     external: dict[str, str] = field(default_factory=dict)  # input name -> local folder
     pinned: dict[str, Pinned] = field(default_factory=dict)  # input name -> an earlier run's artifact
+    warm: Pinned | None = None  # train.warm_start: the earlier submodel to start from on a cache miss
 
 
 @dataclass
 class Plan:
     nodes: list[Node]
     left_out: list[dict[str, str]]
+    warm: dict[str, Pinned] = field(default_factory=dict)  # block id -> its newest earlier submodel
 
     def node(self, name: str) -> Node:
         return next(n for n in self.nodes if n.name == name)
@@ -117,6 +119,45 @@ def resolve_frame(cfg: Config, store: Store) -> dict[str, Pinned]:
                            "recorded, or collected by gc: name a run to keep it)") from None
         pins[name] = pin
     return pins
+
+
+def resolve_warm(cfg: Config, store: Store) -> dict[str, Pinned]:
+    """``train.warm_start``: per level-0 block id the submodel its train_block node made in the newest
+    succeeded run of this config name that has one and whose output is still stored (empty when
+    off). Used only where that block's own key misses (:func:`warm_node`)."""
+    if not cfg.train.warm_start:
+        return {}
+    found: dict[str, Pinned] = {}
+    runs = [r for r in store.list_runs() if not is_plan_record(r) and r.get("state") == "succeeded"
+            and run_config_name(r) == cfg.name]
+    for rec in reversed(runs):
+        for name, n in (rec.get("nodes") or {}).items():
+            block = n.get("block")
+            if n.get("stage") != TRAIN_BLOCK or not block or block in found or not n.get("outputs"):
+                continue
+            try:
+                store.open_tree(n["outputs"])
+            except (StoreError, ValueError):
+                continue
+            found[block] = Pinned(rec["run_id"], name, n["outputs"])
+    return found
+
+
+def warm_node(node: Node) -> Node:
+    """The warm-started form of a train_block node whose own key missed (pure): its earlier submodel
+    as the pinned input ``warm`` and ``train.warm_steps`` as its steps, so its key says both.
+
+    >>> from orchestrator.config import Resources
+    >>> from workers.train_block import Recipe
+    >>> n = Node("train_block[L0_0_0]", TRAIN_BLOCK, Recipe(block="L0_0_0", steps=900, warm_steps=200),
+    ...          {"data": "gather[L0_0_0]"}, Resources(), "L0_0_0", warm=Pinned("r1", "train_block[L0_0_0]", "ab" * 32))
+    >>> w = warm_node(n)
+    >>> w.recipe.steps, sorted(w.pinned), w.warm
+    (200, ['warm'], None)
+    """
+    assert node.warm is not None
+    return dataclasses.replace(node, recipe=dataclasses.replace(node.recipe, steps=node.recipe.warm_steps),
+                               pinned={**node.pinned, "warm": node.warm}, warm=None)
 
 
 def build(cfg: Config, base: Path, frame: dict[str, Pinned] | None = None) -> Plan:
@@ -249,7 +290,7 @@ def expand(cfg: Config, plan: Plan, done: Node, folder: Callable[[], Path]) -> l
                         res.gather, block=bid))
     for bid in level0:
         new.append(Node(node_name(TRAIN_BLOCK, bid), TRAIN_BLOCK, dataclasses.replace(cfg.train, block=bid),
-                        {"data": node_name(GATHER, bid)}, res.train_block, block=bid))
+                        {"data": node_name(GATHER, bid)}, res.train_block, block=bid, warm=plan.warm.get(bid)))
     for n in lod_nodes(part):
         new.append(Node(n["name"], LOD_DISTILL, dataclasses.replace(cfg.lod, block=n["block"]),
                         n["inputs"], res.lod_distill, block=n["block"]))

@@ -118,3 +118,24 @@ def test_a_photo_that_does_not_see_a_block_leaves_its_data_byte_identical(city, 
     assert new.name not in [names2[k] for k in b2[other]["cameras"] + b2[other].get("eval_cameras", [])]
     assert tree_digest(gathered(city, tmp_path / "o1", other)) == tree_digest(gathered(city2, tmp_path / "o2", other))
     assert tree_digest(gathered(city, tmp_path / "s1", seen)) != tree_digest(gathered(city2, tmp_path / "s2", seen))
+
+
+def test_a_warm_start_begins_from_the_earlier_submodel(city, tmp_path, monkeypatch):
+    from workers.submodel import load_submodel
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    d = gathered(city, tmp_path / "d")
+    tb.run(recipe(), {"data": d}, tmp_path / "cold")
+    still = recipe(steps=1, lr=1e-20, lr_final=1e-20)  # one step that cannot move a weight
+    tb.run(still, {"data": d, "warm": tmp_path / "cold"}, tmp_path / "warm")
+    tb.run(still, {"data": d}, tmp_path / "fresh")
+    a, w, f = (load_submodel(tmp_path / k).state_dict() for k in ("cold", "warm", "fresh"))
+    assert all(torch.allclose(w[k], a[k], atol=1e-6) for k in a)
+    assert not all(torch.allclose(f[k], a[k], atol=1e-6) for k in a)
+    start = json.loads((tmp_path / "warm" / "log.jsonl").read_text().splitlines()[0])
+    assert start["event"] == "start" and start["warm"] is True
+    with pytest.raises(BadInput, match="another field architecture"):
+        tb.run(recipe(steps=1, mlp_width=8), {"data": d, "warm": tmp_path / "cold"}, tmp_path / "other")
+    with pytest.raises(BadInput, match="block 'L0_0_0', expected 'L0_1_0'"):
+        tb.run(recipe(block="L0_1_0", steps=1), {"data": gathered(city, tmp_path / "d1", "L0_1_0"),
+                                                 "warm": tmp_path / "cold"}, tmp_path / "elsewhere")

@@ -328,6 +328,7 @@ def train_prefix(cfg_path: Path, run_id: str, sets: tuple[str, ...] = ()) -> dic
     cfg, base = config.load(cfg_path, sets=sets)
     store = Store(cfg.store.url)
     plan = planmod.build(cfg, base, planmod.resolve_frame(cfg, store))
+    plan.warm = planmod.resolve_warm(cfg, store)  # as run builds it
     keep = (planmod.SYNTH, planmod.INGEST, planmod.PARTITION, planmod.GATHER, planmod.TRAIN_BLOCK)
 
     def expand(node, folder):
@@ -369,3 +370,30 @@ def test_plan_says_which_blocks_are_cached_and_why_the_others_train(tmp_path, ca
     free = plan_text(path, "source.synth.revisit=1", capsys=capsys)
     assert f"training: 0 of {len(trains)} blocks cached, {len(trains)} to train" in free
     assert free.count("the frame is not pinned (ingest.frame_from)") >= len(trains)
+
+
+def test_warm_start_trains_only_the_changed_blocks_from_their_earlier_submodels(tmp_path):
+    path = tiny_config(tmp_path, train={"steps": 2, "eval_every": 0, "ckpt_every": 0})
+    r1 = "tiny-20250101-000001-1"
+    first = train_prefix(path, r1)
+    again = train_prefix(path, "tiny-20250101-000002-1", ("train.warm_start=true",))
+    assert all(r.state is State.CACHED for r in again.values())  # nothing changed: warm_start changes no key
+    back = ("source.synth.revisit=1", "ingest.frame_from=latest", "train.warm_start=true", "train.warm_steps=1")
+    second = train_prefix(path, "tiny-20250101-000003-1", back)
+    store = Store(config.load(path)[0].store.url)
+    warm = 0
+    for name, r in second.items():
+        if not name.startswith("train_block["):
+            continue
+        if r.state is State.CACHED:
+            assert second[name.replace("train_block", "gather")].digest == first[name.replace("train_block", "gather")].digest
+            continue
+        assert r.state is State.DONE and r.node.recipe.steps == 1
+        # the newest run that has the block's submodel: the second, which found it in the store
+        assert r.node.pinned["warm"] == planmod.Pinned("tiny-20250101-000002-1", name, first[name].digest)
+        meta = json.loads((store.materialize(r.digest) / "model.json").read_text())
+        assert meta["metrics"]["steps"] == 1
+        warm += 1
+    assert warm >= 1
+    rec = store.get_run("tiny-20250101-000003-1")["nodes"]
+    assert any("warm" in (n.get("pinned") or {}) for n in rec.values())

@@ -647,6 +647,12 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     spans, geos = _merge_weak_blocks(r, B, train, geo0, counts0, n_levels, grid_desc, left_out)
     final, children = _coarse_levels(B, levels, spans, geos, left_out)
     blocks = _blocks(final, children)
+    if pinned is not None:  # a block the earlier partition has keeps its local frame (§2.7: warm starts)
+        earlier = {b.id: b for b in pinned.blocks}
+        for b in blocks:
+            e = earlier.get(b.id)
+            if e is not None and tuple(e.span) == tuple(b.span) and np.allclose(e.cell, b.cell, rtol=0, atol=0):
+                b.center, b.scale = tuple(e.center), e.scale
     part = Partition(levels, blocks, left_out)
     by_level = [[k for k, b in enumerate(blocks) if b.level == l] for l in range(n_levels)]
     boxes = [np.array([final[k][1].prism for k in ks]) for ks in by_level]

@@ -33,6 +33,10 @@ Evaluation every ``eval_every`` steps on the block's own pixels of the held-out 
 partition's masks of the block's eval cameras): PSNR, SSIM, LPIPS (AlexNet, ``citymath.metrics``),
 each line with step, wall time and process CPU time.
 
+Warm start (optional input ``warm``: an earlier submodel of the block, same local frame and field
+architecture): the field starts from its weights, every hash level from the first step; the prior,
+the occupancy grid and Adam start afresh (docs/design.md §2.7).
+
 Checkpoints (``ckpt.save`` every ``ckpt_every`` steps; one ``state.safetensors`` with the model's
 state dict, Adam state, occupancy grid, RNG states, step, wall time, and the log so far) make a
 resumed run continue exactly: with one thread on the CPU the resumed parameters are bit-identical to
@@ -69,7 +73,8 @@ from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_reci
                             describe, doc, empty_output, load_recipe, need, num, to_dict, write_json)
 from workers.blockdata import BlockData, BlockInfo, EvalView, Rays, gather, recipe_fields
 from workers.rays import check_cache
-from workers.submodel import (APPEARANCE_FILE, Heartbeat, Log, adam_tensors, configure, level_schedule, lr_schedule,
+from workers.submodel import (APPEARANCE_FILE, Heartbeat, Log, adam_tensors, configure, level_schedule, load_block_model,
+                              lr_schedule,
                               read_log, read_state, recipe_digest, restore_adam, save_state, write_submodel)
 
 STAGE = "train_block"
@@ -157,10 +162,17 @@ class Recipe:
                                 "colour; rays are built per batch): with more pixels, a uniform random "
                                 "subset that fits (seeded); must hold one batch", 4096.0)
     seed: int = doc("random seed (rays, jitter, backgrounds, initialization)", 0)
+    # a city that changes (docs/design.md §2.7): how the orchestrator builds the graph, not what a
+    # node computes (a warm-started node has the earlier submodel as input warm and warm_steps as steps)
+    warm_start: bool = doc("a block whose data changed since the newest run of this config trains from "
+                           "that run's submodel of it (input warm), for warm_steps steps; a block whose "
+                           "data did not change is a cache hit either way", False, key=False)
+    warm_steps: int = doc("steps of a warm-started block (all hash levels from the start)", 300, key=False)
 
     def validate(self) -> None:
         check_cache(self, self.rays_per_batch, "rays_per_batch")
         need(self, self.steps >= 1, "steps", "at least 1")
+        need(self, self.warm_steps >= 1, "warm_steps", "at least 1")
         need(self, self.rays_per_batch >= 1, "rays_per_batch", "at least 1")
         need(self, self.samples >= 8, "samples", "at least 8")
         need(self, self.grid_resolution >= 2, "grid_resolution", "at least 2")
@@ -202,11 +214,12 @@ class Recipe:
 
 class Trainer:
     def __init__(self, recipe: Recipe, info: BlockInfo, rays: Rays, evals: list[EvalView], prior: torch.Tensor,
-                 device: torch.device, log=print):
+                 device: torch.device, log=print, warm: bool = False):
         from citymath.field import SubModel
 
         self.recipe = recipe
         self.info = info
+        self.warm = warm  # starts from an earlier submodel: every hash level from the first step
         self.device = device
         self.log = log
         seed = (recipe.seed * 1_000_003 + zlib.crc32(info.id.encode())) % (2 ** 63)
@@ -246,7 +259,16 @@ class Trainer:
 
     def level_fraction(self, step: int) -> float:
         r = self.recipe
-        return level_schedule(step, r.steps, r.coarse_to_fine)
+        return 1.0 if self.warm else level_schedule(step, r.steps, r.coarse_to_fine)
+
+    def start_from(self, folder: Path) -> None:
+        """The field's weights from an earlier submodel of this block (its frame and architecture
+        checked; BadInput otherwise). The occupancy grid keeps this data's prior: the earlier
+        grid knew the block as it was."""
+        earlier = load_block_model(folder, self.info, "warm", self.device)
+        if earlier.cfg != self.model.cfg:
+            raise BadInput(f"{Path(folder) / 'model.json'}: another field architecture than the recipe's (input warm)")
+        self.model.load_state_dict(earlier.state_dict())
 
     # -- one step
     def train_step(self) -> float:
@@ -441,7 +463,7 @@ def load_data(recipe: Recipe, inputs: dict[str, Path], log=print) -> BlockData:
     orchestrator runs so that this stage's key follows the block's data alone), or gathered here from
     inputs ``scene`` and ``partition`` (standalone). The same data either way, bit for bit."""
     if "data" in inputs:
-        check_inputs(inputs, "train_block", ["data"])
+        check_inputs(inputs, "train_block", ["data"], optional=["warm"])
         data = BlockData.load(Path(inputs["data"]))
         if data.info.id != recipe.block:
             raise BadInput(f"{Path(inputs['data'])}: data of block {data.info.id!r}, expected {recipe.block!r}")
@@ -450,7 +472,7 @@ def load_data(recipe: Recipe, inputs: dict[str, Path], log=print) -> BlockData:
         if diff:
             raise BadInput(f"{Path(inputs['data'])}: gathered with another recipe: {', '.join(diff)}")
         return data
-    check_inputs(inputs, "train_block", ["scene", "partition"])
+    check_inputs(inputs, "train_block", ["scene", "partition"], optional=["warm"])
     return gather(Path(inputs["scene"]), Path(inputs["partition"]), recipe.block, recipe, log)
 
 
@@ -470,19 +492,22 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     out.mkdir(parents=True, exist_ok=True)
     threads, device = configure()
     info, rays, evals = data.info, data.rays, data.evals
-    trainer = Trainer(recipe, info, rays, evals, data.prior, device, log)
+    trainer = Trainer(recipe, info, rays, evals, data.prior, device, log, warm="warm" in inputs)
     resumed = False
     if ckpt is not None:
         latest = ckpt.latest()
         if latest is not None:
             trainer.load_checkpoint(Path(latest))
             resumed = True
+    if "warm" in inputs and not resumed:
+        trainer.start_from(Path(inputs["warm"]))
     setup_s = time.perf_counter() - t_start
     with trainer.events.open(out / "log.jsonl"):
         if resumed:
             trainer.event({"event": "resumed", "from_step": trainer.step})
         else:
             trainer.event({"event": "start", "block": info.id, "rays": len(rays), "eval_views": len(evals),
+                           "warm": trainer.warm,
                            "threads": threads, "device": str(device), "setup_s": round(setup_s, 3),
                            "prior_occupied": float(trainer.prior.float().mean())})
         r = recipe
@@ -566,6 +591,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--block", required=True, help="block id")
     ap.add_argument("--out", required=True, type=Path, help="output submodel folder (created; must be empty)")
     add_recipe_args(ap, "train")
+    ap.add_argument("--warm", type=Path, help="an earlier submodel of the block to start from (recipe steps, "
+                                              "all hash levels from the start)")
     ap.add_argument("--ckpt", type=Path, help="checkpoint folder: resume from its latest checkpoint, save to it")
     ap.add_argument("--threads", type=int, help="torch threads (default: OMP_NUM_THREADS or all usable CPUs)")
     args = ap.parse_args(argv)
@@ -579,7 +606,7 @@ def main(argv: list[str] | None = None) -> int:
         if (args.data is None) == (args.scene is None or args.partition is None):
             raise BadInput("give --data, or --scene and --partition")
         inputs = {"data": args.data} if args.data else {"scene": args.scene, "partition": args.partition}
-        return run(recipe, inputs, out, ck)
+        return run(recipe, {**inputs, **({"warm": args.warm} if args.warm else {})}, out, ck)
 
     return cli_result(body)
 
