@@ -621,6 +621,11 @@ def predict(cfg, blocks: list[BlockLoad] | None = None, capture: Capture | None 
     ``partition.grid`` and ``capture`` (default: :func:`capture_for`); ``plan`` the expanded plan
     (default: :func:`graph_nodes` for these blocks)."""
     capture = capture or capture_for(cfg, base)
+    photo = (capture.width, capture.height)  # what sfm sees; the stages after ingest see the photos as it sizes them
+    from workers.ingest import fit_size
+
+    w, h = fit_size(capture.width, capture.height, cfg.ingest.max_image_size)
+    capture = dataclasses.replace(capture, width=w, height=h)
     notes: list[str] = []
     from_grid = blocks is None
     if from_grid:
@@ -632,6 +637,7 @@ def predict(cfg, blocks: list[BlockLoad] | None = None, capture: Capture | None 
     image_size = image_size or (capture.width, capture.height)
     plan = plan or graph_nodes(cfg, blocks, base)
     wl = _workload(cfg, blocks, capture, from_grid, n_eval_views, image_size, min(n_offpath_views, n_eval_views))
+    wl.photo = photo if from_grid else wl.photo
     tasks = [_task(wl, node) for node in plan.nodes]
     stages, warnings = _stage_costs(tasks, cfg.resources, wl.notes_by_stage)
     refine_out = [x["reason"] for x in plan.left_out if x.get("what") == planmod.REFINE]
@@ -671,6 +677,7 @@ class _Workload:
     memo: dict[tuple, dict[str, float]]  # see _memo
     notes_by_stage: dict[str, Any] = field(default_factory=dict)
     n_offpath: int = 0                   # held-out views off the capture path (of n_eval_views)
+    photo: tuple[int, int] = (0, 0)      # the photos' own size, as sfm sees them (0: w x h)
 
 
 def _workload(cfg, blocks: list[BlockLoad], capture: Capture, from_grid: bool, n_eval_views: int,
@@ -722,18 +729,19 @@ def _synth_cost(wl: _Workload, node) -> tuple[float, float, float]:
 
 
 def _sfm_cost(wl: _Workload, node) -> tuple[float, float, float]:
-    """workers/sfm.py on ``wl.n_img`` photos of ``wl.w`` x ``wl.h`` (the scene's, else the assumed
-    capture): conversion, SIFT per pixel (at most ``max_image_size``), matching per pair and
+    """workers/sfm.py on ``wl.n_img`` photos of their own size (``wl.photo``, else ``wl.w`` x ``wl.h``:
+    the scene's, or the assumed capture): conversion, SIFT per pixel (at most ``max_image_size``), matching per pair and
     feature pair, mapping per image and feature, all spread over the task's CPUs except the mapper's
     growth (rough: calibrated on the synth city only, see the SFM_* constants); the undistortion like
     the conversion."""
     from workers import colmap_sfm, sfm
 
     r = node.recipe
-    n, px = wl.n_img, float(wl.w * wl.h)
-    small = r.thresholds == "small_images" or (r.thresholds == "auto" and max(wl.w, wl.h) < sfm.SMALL_IMAGE_PX)
+    pw, ph = wl.photo if wl.photo[0] else (wl.w, wl.h)
+    n, px = wl.n_img, float(pw * ph)
+    small = r.thresholds == "small_images" or (r.thresholds == "auto" and max(pw, ph) < sfm.SMALL_IMAGE_PX)
     th = colmap_sfm.SMALL_IMAGES if small else colmap_sfm.COLMAP
-    sift_px = px * min(1.0, r.max_image_size / max(wl.w, wl.h)) ** 2
+    sift_px = px * min(1.0, r.max_image_size / max(pw, ph)) ** 2
     feats = min(float(th.max_num_features), sift_px * SFM_FEATURES_PER_PIXEL)
     method = r.matching if r.matching != "auto" else ("exhaustive" if n <= r.exhaustive_max_images else "sequential")
     pairs = colmap_sfm.n_pairs(n, colmap_sfm.Settings(matching=method, overlap=r.sequential_overlap))
