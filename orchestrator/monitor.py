@@ -370,8 +370,15 @@ def summary(runs: dict, wall_s: float, predicted: dict[str, tuple[float, float]]
     computed = sum(r.state.value == "done" for r in runs.values())
     cached = sum(r.state.value == "cached" for r in runs.values())
     failed = sum(r.state.value in ("failed", "cancelled") for r in runs.values())
+    trains = [r for r in runs.values() if r.node.stage == "train_block"]
+    blocks = ""
+    if trains:  # what a visit back retrained (docs/design.md §2.7)
+        done = [r for r in trains if r.state.value == "done"]
+        warm = sum("warm" in r.node.pinned for r in done)
+        blocks = (f"\ntrain_block: {len(done)} computed ({warm} warm-started), "
+                  f"{sum(r.state.value == 'cached' for r in trains)} cached")
     return (f"{table}\n{len(runs)} nodes: {computed} computed, {cached} cached, {failed} failed; "
-            f"wall {wall_s:.1f}s")
+            f"wall {wall_s:.1f}s{blocks}")
 
 
 def _num(x: float | None, fmt: str) -> str:

@@ -39,11 +39,17 @@ def test_reset_lowers_the_peak_to_the_current_rss():
 
 
 def test_end_table_shows_measured_beside_predicted():
+    node = lambda stage, **pinned: SimpleNamespace(stage=stage, pinned=pinned)  # noqa: E731
     runs = {"train_block[L0_0_0]": SimpleNamespace(state=State.DONE, wall_s=301.5, attempts=1,
-                                                   metrics={"psnr": 22.1}, usage={"peak_rss_gb": 1.234}),
-            "package": SimpleNamespace(state=State.CACHED, wall_s=0.0, attempts=0, metrics={}, usage={})}
+                                                   metrics={"psnr": 22.1}, usage={"peak_rss_gb": 1.234},
+                                                   node=node("train_block", warm="earlier")),
+            "train_block[L0_0_1]": SimpleNamespace(state=State.CACHED, wall_s=0.0, attempts=0, metrics={}, usage={},
+                                                   node=node("train_block")),
+            "package": SimpleNamespace(state=State.CACHED, wall_s=0.0, attempts=0, metrics={}, usage={},
+                                       node=node("package"))}
     text = monitor.summary(runs, 302.0, {"train_block[L0_0_0]": (250.0, 2.5)})
-    head, row, cached = text.splitlines()[:3]
+    head, row, _, cached = text.splitlines()[:4]
+    assert text.splitlines()[-1] == "train_block: 1 computed (1 warm-started), 1 cached"
     assert head.split()[:6] == ["node", "state", "time_s", "pred_s", "peak_gb", "pred_gb"]
     assert row.split()[:6] == ["train_block[L0_0_0]", "done", "301.5", "250.0", "1.23", "2.50"]
     assert cached.split()[:6] == ["package", "cached", "0.0", "-", "-", "-"]

@@ -1,0 +1,102 @@
+"""A visit back to the demo city: what retrains, what it costs, and how the changed building looks.
+
+Three runs of configs/toycity.yaml in one store: the first visit (the demo); a visit back
+(``source.synth.revisit=1``: one building raised and re-coloured, 8 new photos of it, every 4th held
+out) on the first run's frame and grid with warm starts (``ingest.frame_from``,
+``train.warm_start``); and the same visit back without the pin, so every block trains from scratch
+(the full retrain). Tabulated per run: train_block nodes computed and cached, wall time, the baked
+scene's PSNR on the first visit's held-out views and on the new held-out photos of the changed
+building, and how many bakes of untouched blocks came out byte-identical to the first run's. The
+warm run's ``plan`` (which blocks train and why) is printed first.
+
+    python bench/bench_revisit.py --work DIR [--store PATH] [--set KEY=VALUE ...] [--write]
+
+Three demo runs (about 40 min on 2 cores, AMD EPYC; a rerun only rescores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench.bench_sfm import orchestrator, package_views, run_id_of  # noqa: E402
+from bench.docs import cpu_model, write_section  # noqa: E402
+from orchestrator import config as configmod  # noqa: E402
+from orchestrator import plan as planmod  # noqa: E402
+from orchestrator.cli import open_store  # noqa: E402
+
+HEADING = "## A visit back: new photos of one changed building"
+CONFIG = ROOT / "configs" / "toycity.yaml"
+BACK = ["--set", "source.synth.revisit=1"]
+
+
+def counts(rec: dict, stage: str) -> tuple[int, int]:
+    """(computed, cached) nodes of ``stage`` in a run record."""
+    states = [n.get("state") for n in rec["nodes"].values() if n.get("stage") == stage]
+    return states.count("done"), states.count("cached")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--work", type=Path, required=True)
+    ap.add_argument("--store", type=Path, help="store to use (default WORK/store; the demo's: its first run is cached)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a config override for every run")
+    ap.add_argument("--write", action="store_true", help="replace this benchmark's section of docs/benchmarks.md")
+    args = ap.parse_args(argv)
+    work = args.work.resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    store_path = (args.store or work / "store").resolve()
+    common = ["--store", str(store_path), *[x for kv in args.set for x in ("--set", kv)]]
+    first = run_id_of(orchestrator(["run", str(CONFIG), *common], work / "first.log"))
+    warm_sets = [*BACK, "--set", f"ingest.frame_from={first}", "--set", "train.warm_start=true"]
+    plan_text = subprocess.run([sys.executable, "-m", "orchestrator", "plan", str(CONFIG), *common, *warm_sets],
+                               cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    training = plan_text[plan_text.index("training:"):].split("\n\n")[0]
+    print(training)
+    warm = run_id_of(orchestrator(["run", str(CONFIG), *common, *warm_sets], work / "warm.log"))
+    full = run_id_of(orchestrator(["run", str(CONFIG), *common, *BACK], work / "full.log"))
+    cfg, base = configmod.load(CONFIG, store=str(store_path))
+    store = open_store(cfg, base)
+    recs = {k: store.get_run(r) for k, r in (("first", first), ("warm", warm), ("full", full))}
+    synth_dir = Path(store.materialize(recs["warm"]["nodes"][planmod.SYNTH]["outputs"]))
+    visit = json.loads((synth_dir / "synth.json").read_text())["revisit"][0]
+    views = {k: package_views(store, r) for k, r in recs.items()}
+    old_eval = sorted(views["first"])
+    new_eval = [n for n in visit["eval"] if n in views["warm"] and n in views["full"]]
+    first_bakes = {n: v["outputs"] for n, v in recs["first"]["nodes"].items() if v.get("stage") == planmod.BAKE}
+    rows = []
+    for k, r in recs.items():
+        tc, tk = counts(r, planmod.TRAIN_BLOCK)
+        same = sum(1 for n, v in r["nodes"].items() if v.get("stage") == planmod.BAKE and first_bakes.get(n) == v["outputs"])
+        new = f"{np.mean([views[k][n] for n in new_eval]):.2f}" if k != "first" and new_eval else "-"
+        old = np.mean([views[k][n] for n in old_eval if n in views[k]])
+        wall = r["finished"] - r["created"]
+        rows.append(f"| {k} | `{r['run_id']}` | {tc} / {tk} | {wall:.0f} | {old:.2f} | {new} | "
+                    f"{same} of {len(first_bakes)} |")
+    sets = "".join(f" --set {kv}" for kv in args.set)
+    text = (f"{HEADING}\n\n`python bench/bench_revisit.py --work DIR{sets}` ({cpu_model()}). The demo city, then a visit "
+            f"back (`source.synth.revisit=1`: building {visit['building']} raised from {visit['height_m'][0]:.1f} m to "
+            f"{visit['height_m'][1]:.1f} m and re-coloured, {len(visit['views'])} new photos of it, held out "
+            f"{', '.join(visit['eval'])}) on the first run's frame with warm starts, and the same visit back "
+            "without the pin (every block from scratch). Baked scene, PSNR at full resolution; old views: the first "
+            "visit's held-out photos (the changed building is in some of them, as it now stands only in the new "
+            "photos); new views: the held-out new photos of the changed building.\n\n"
+            "The warm run's plan:\n\n```\n" + training + "\n```\n\n"
+            "| run | id | train_block computed / cached | wall s | old views dB | new views dB | bakes identical to the first run's |\n"
+            "| --- | --- | --- | --- | --- | --- | --- |\n" + "\n".join(rows) + "\n")
+    print(text)
+    if args.write:
+        write_section(HEADING, text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
