@@ -540,11 +540,14 @@ def test_campus_prediction(prediction, campus):
     assert ms[1] == ms[4] == math.inf and ms[5] > ms[8] > ms[24] > 0
     # more GPUs than blocks cannot shorten the train fan-out below one block's time
     assert ms[24] >= train.seconds + p.stage("partition").seconds
-    # with refine on one device (workers 1), one GPU runs every task one after the other
+    # with refine on one device (workers 1), one GPU runs every GPU task one after the other, and
+    # the CPU tasks besides: the gathers overlap the trainings of blocks gathered before them
     one = costmodel.predict(dataclasses.replace(cfg0, refine=dataclasses.replace(cfg0.refine, workers=1)))
     gpu_work = sum(t.seconds * t.gpus for t in one.tasks)
-    assert costmodel.makespans(one, (1,))[1] == pytest.approx(gpu_work + sum(t.seconds for t in one.tasks
-                                                                             if t.gpus == 0))
+    cpu = sum(t.seconds for t in one.tasks if t.gpus == 0 and t.stage != "gather")
+    gathers = [t.seconds for t in one.tasks if t.stage == "gather"]
+    assert len(gathers) == 24
+    assert gpu_work + cpu + max(gathers) - 1e-6 <= costmodel.makespans(one, (1,))[1] <= gpu_work + cpu + sum(gathers) + 1e-6
     # ... but then all submodels' state is on one device, which the model says outgrows one GPU,
     # and it names the fewest workers whose share fits
     assert any(w.startswith("refine: predicted") and "GPU memory" in w for w in one.warnings)
