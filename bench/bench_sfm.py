@@ -114,6 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     mean_t = float(np.mean([v_t[n] for n in common]))
     mean_i = float(np.mean([v_i[n] for n in common]))
     m = sfm_node["metrics"]
+    from workers.ingest import fit_size
+
+    tw, th = fit_size(w, h, configmod.load(CONFIG, sets=args.set)[0].ingest.max_image_size)
     sets = "".join(f" --set {kv}" for kv in args.set)
     heading = HEADING.format(size=f"{w}x{h}")
     text = (f"{heading}\n\n`python bench/bench_sfm.py --work DIR --size {w}x{h}{sets}` ({cpu_model()}). The demo city at "
@@ -124,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{math.radians(float(np.median(rot))) * fx:.2f} px at the focal length {fx:.0f} px), camera centre "
             f"median {np.median(trans):.2f} m (max {trans.max():.2f}; {float(np.median(trans)) / dist * fx:.2f} px "
             f"at the median camera distance {dist:.0f} m). Baked scene, held-out views both runs hold out "
-            f"(full resolution):\n\n| view | true poses dB | photos alone dB | difference |\n| --- | --- | --- | --- |\n"
+            f"(at the size the scenes train on, {tw}x{th}):\n\n| view | true poses dB | photos alone dB | difference |\n| --- | --- | --- | --- |\n"
             + "\n".join(rows) + f"\n| mean | {mean_t:.2f} | {mean_i:.2f} | {mean_i - mean_t:+.2f} |\n")
     print(text)
     if args.write:
