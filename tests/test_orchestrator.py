@@ -54,10 +54,10 @@ def computed(runs):
 def test_rerun_hits_cache_and_recipe_change_recomputes_only_dependents(tmp_path, capsys):
     path = tiny_config(tmp_path)
     first, store = run_inline(path, "r1")
-    assert set(first) == {"synth", "ingest", "partition", "train_block[L0_0_0]",
-                          "train_block[L0_1_0]", "refine", "bake[L0_0_0]", "bake[L0_1_0]",
-                          "package"}
-    assert counts(first) == {State.DONE: 9, State.CACHED: 0, State.FAILED: 0}
+    assert set(first) == {"synth", "ingest", "partition", "gather[L0_0_0]", "gather[L0_1_0]",
+                          "train_block[L0_0_0]", "train_block[L0_1_0]", "refine", "bake[L0_0_0]",
+                          "bake[L0_1_0]", "package"}
+    assert counts(first) == {State.DONE: 11, State.CACHED: 0, State.FAILED: 0}
     # every computed node records when its task body ran: the report's timeline is measured
     from orchestrator import report
 
@@ -77,7 +77,7 @@ def test_rerun_hits_cache_and_recipe_change_recomputes_only_dependents(tmp_path,
     # every computed node records its peak memory; a cache hit keeps the computation's
     assert all(r.usage["peak_rss_gb"] > 0.05 for r in first.values())
     second, _ = run_inline(path, "r2")
-    assert counts(second) == {State.DONE: 0, State.CACHED: 9, State.FAILED: 0}
+    assert counts(second) == {State.DONE: 0, State.CACHED: 11, State.FAILED: 0}
     assert {n: r.usage for n, r in second.items()} == {n: r.usage for n, r in first.items()}
     rec2 = next(r for r in store.list_runs() if r["run_id"] == "r2")
     assert rec2["nodes"]["refine"]["usage"] == first["refine"].usage
@@ -98,12 +98,13 @@ def test_rerun_hits_cache_and_recipe_change_recomputes_only_dependents(tmp_path,
     changed = any(third[b].digest != second[b].digest for b in ("bake[L0_0_0]", "bake[L0_1_0]"))
     assert changed
     assert computed(third) == {"bake[L0_0_0]", "bake[L0_1_0]", "package"}
-    # A training setting reruns everything downstream of the blocks; the prefix stays cached.
+    # A training setting reruns everything downstream of the blocks' data; the prefix and the
+    # gathered data (which the steps do not decide) stay cached.
     path = tiny_config(tmp_path, bake={"alpha_threshold": 0.02, "plane_dilation": 3},
                        train={"steps": 13})
     fifth, _ = run_inline(path, "r5")
-    assert {n for n, r in fifth.items() if r.state is State.CACHED} == {"synth", "ingest",
-                                                                        "partition"}
+    assert {n for n, r in fifth.items() if r.state is State.CACHED} == {"synth", "ingest", "partition",
+                                                                        "gather[L0_0_0]", "gather[L0_1_0]"}
     # Resources never enter a key.
     path = tiny_config(tmp_path, bake={"alpha_threshold": 0.02, "plane_dilation": 3},
                        train={"steps": 13},

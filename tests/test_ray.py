@@ -39,7 +39,7 @@ def test_embedded_run_then_rerun_from_cache(tmp_path):
 
     browser = viewer_check.available()[0] or bool(os.environ.get("CI"))
     cfg = tiny_config(tmp_path, browser_check="on" if browser else "off")
-    n = 10 if browser else 9
+    n = 12 if browser else 11  # 2 blocks: a gather and a train_block each
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
     first = orchestrator("run", str(cfg), cwd=tmp_path, env=env)
     assert first.returncode == 0, first.stderr[-3000:]
