@@ -109,7 +109,8 @@ def table(rows: list[dict]) -> str:
 
 
 def deltas(rows: list[dict]) -> str:
-    """One line per scene: each mode's gain over appearance none."""
+    """Per scene and mode its gain over appearance none, both read alike (unfitted, fitted), and
+    the mode read fitted against none as it renders (the protocol of NeRF-W and its successors)."""
     keys = [("psnr_after", "refine after"), ("psnr_fit_after", "fitted"), ("seam_psnr_after", "seam"),
             ("seam_psnr_fit_after", "seam fitted"), ("baked_psnr", "baked"), ("baked_psnr_fit", "baked fitted")]
     out = []
@@ -121,6 +122,15 @@ def deltas(rows: list[dict]) -> str:
             parts = [f"{label} {r[k] - base[k]:+.2f}" for k, label in keys
                      if r.get(k) is not None and base.get(k) is not None]
             out.append(f"- {scene}, {r['mode']} against none (dB): " + ", ".join(parts))
+            # NeRF-W's protocol: the model with per-image codes is scored through the held-out photo's
+            # code fitted on the other half; a model without has none and is scored as it renders
+            cross = [(f, u, label) for f, u, label in (("psnr_fit_after", "psnr_after", "refine after"),
+                                                     ("seam_psnr_fit_after", "seam_psnr_after", "seam"),
+                                                     ("baked_psnr_fit", "baked_psnr", "baked"))
+                     if r.get(f) is not None and base.get(u) is not None]
+            if cross:
+                out.append(f"- {scene}, {r['mode']} fitted against none as it renders (dB): "
+                           + ", ".join(f"{label} {r[f] - base[u]:+.2f}" for f, u, label in cross))
     return "\n".join(out)
 
 
