@@ -321,9 +321,9 @@ class Driver:
         if r.key is None:
             r.key = node_key(r.node, {k: _keyed(v) for k, v in inputs.items()})
             if r.node.warm is not None and self.store.get_action(r.key) is None:
-                # its own key missed and an earlier submodel of the block is stored: train from that
-                # (train.warm_start, docs/design.md §2.7), keyed by it
-                r.node = warm_node(r.node)
+                # its own key missed and its earlier artifact is stored: start from that
+                # (warm_start, docs/design.md §2.7), keyed by it
+                r.node = warm_node(r.node, inputs, self.store.get_run)
                 inputs = self._inputs(r)
                 r.key = node_key(r.node, {k: _keyed(v) for k, v in inputs.items()})
         hit = self.store.get_action(r.key)

@@ -60,14 +60,14 @@ class Node:
     block: str | None = None
     external: dict[str, str] = field(default_factory=dict)  # input name -> local folder
     pinned: dict[str, Pinned] = field(default_factory=dict)  # input name -> an earlier run's artifact
-    warm: Pinned | None = None  # train.warm_start: the earlier submodel to start from on a cache miss
+    warm: Pinned | None = None  # warm_start: the earlier artifact to start from on a cache miss
 
 
 @dataclass
 class Plan:
     nodes: list[Node]
     left_out: list[dict[str, str]]
-    warm: dict[str, Pinned] = field(default_factory=dict)  # block id -> its newest earlier submodel
+    warm: dict[str, Pinned] = field(default_factory=dict)  # node name -> its newest earlier artifact
 
     def node(self, name: str) -> Node:
         return next(n for n in self.nodes if n.name == name)
@@ -122,42 +122,60 @@ def resolve_frame(cfg: Config, store: Store) -> dict[str, Pinned]:
 
 
 def resolve_warm(cfg: Config, store: Store) -> dict[str, Pinned]:
-    """``train.warm_start``: per level-0 block id the submodel its train_block node made in the newest
-    succeeded run of this config name that has one and whose output is still stored (empty when
-    off). Used only where that block's own key misses (:func:`warm_node`)."""
-    if not cfg.train.warm_start:
+    """Warm starts (docs/design.md §2.7) as {node name: Pinned}: with ``train.warm_start``, per
+    ``train_block[<id>]`` the submodel that node made in the newest succeeded run of this config
+    name that has one still stored; with ``refine.warm_start``, for ``refine`` that run's model set.
+    Used only where the node's own key misses (:func:`warm_node`)."""
+    stages = {s for s, on in ((TRAIN_BLOCK, cfg.train.warm_start), (REFINE, cfg.refine.warm_start)) if on}
+    if not stages:
         return {}
     found: dict[str, Pinned] = {}
     runs = [r for r in store.list_runs() if not is_plan_record(r) and r.get("state") == "succeeded"
             and run_config_name(r) == cfg.name]
     for rec in reversed(runs):
         for name, n in (rec.get("nodes") or {}).items():
-            block = n.get("block")
-            if n.get("stage") != TRAIN_BLOCK or not block or block in found or not n.get("outputs"):
+            if n.get("stage") not in stages or name in found or not n.get("outputs"):
                 continue
             try:
                 store.open_tree(n["outputs"])
             except (StoreError, ValueError):
                 continue
-            found[block] = Pinned(rec["run_id"], name, n["outputs"])
+            found[name] = Pinned(rec["run_id"], name, n["outputs"])
     return found
 
 
-def warm_node(node: Node) -> Node:
-    """The warm-started form of a train_block node whose own key missed (pure): its earlier submodel
-    as the pinned input ``warm`` and ``train.warm_steps`` as its steps, so its key says both.
+def warm_node(node: Node, digests: dict[str, str], earlier: Callable[[str], dict]) -> Node:
+    """The warm-started form of a node whose own key missed (pure but for ``earlier``, run id ->
+    that run's record): its earlier artifact as a pinned input and its warm steps, so its key says
+    both. ``digests``: the node's input digests by input name.
+
+    - train_block: input ``warm`` (the block's earlier submodel), ``steps`` = ``warm_steps``;
+    - refine: input ``earlier`` (the earlier model set), ``frozen`` = the blocks whose ``model:<id>``
+      input is the artifact that run refined (their producer's output then), ``steps`` =
+      ``warm_steps`` (0 when every block is frozen), no phase 1.
 
     >>> from orchestrator.config import Resources
     >>> from workers.train_block import Recipe
     >>> n = Node("train_block[L0_0_0]", TRAIN_BLOCK, Recipe(block="L0_0_0", steps=900, warm_steps=200),
     ...          {"data": "gather[L0_0_0]"}, Resources(), "L0_0_0", warm=Pinned("r1", "train_block[L0_0_0]", "ab" * 32))
-    >>> w = warm_node(n)
+    >>> w = warm_node(n, {"data": "cd" * 32}, lambda run_id: {})
     >>> w.recipe.steps, sorted(w.pinned), w.warm
     (200, ['warm'], None)
     """
     assert node.warm is not None
-    return dataclasses.replace(node, recipe=dataclasses.replace(node.recipe, steps=node.recipe.warm_steps),
-                               pinned={**node.pinned, "warm": node.warm}, warm=None)
+    r = node.recipe
+    if node.stage == REFINE:
+        before = earlier(node.warm.run_id).get("nodes", {})
+        frozen = tuple(sorted(
+            k[len("model:"):] for k, ref in node.inputs.items() if k.startswith("model:")
+            and (before.get(source_of(ref)[0]) or {}).get("outputs") == digests.get(k)))
+        n_models = sum(k.startswith("model:") for k in node.inputs)
+        recipe = dataclasses.replace(r, frozen=frozen, mlp_steps=0,
+                                     steps=0 if len(frozen) == n_models else r.warm_steps)
+        name = "earlier"
+    else:
+        recipe, name = dataclasses.replace(r, steps=r.warm_steps), "warm"
+    return dataclasses.replace(node, recipe=recipe, pinned={**node.pinned, name: node.warm}, warm=None)
 
 
 def build(cfg: Config, base: Path, frame: dict[str, Pinned] | None = None) -> Plan:
@@ -290,13 +308,15 @@ def expand(cfg: Config, plan: Plan, done: Node, folder: Callable[[], Path]) -> l
                         res.gather, block=bid))
     for bid in level0:
         new.append(Node(node_name(TRAIN_BLOCK, bid), TRAIN_BLOCK, dataclasses.replace(cfg.train, block=bid),
-                        {"data": node_name(GATHER, bid)}, res.train_block, block=bid, warm=plan.warm.get(bid)))
+                        {"data": node_name(GATHER, bid)}, res.train_block, block=bid,
+                        warm=plan.warm.get(node_name(TRAIN_BLOCK, bid))))
     for n in lod_nodes(part):
         new.append(Node(n["name"], LOD_DISTILL, dataclasses.replace(cfg.lod, block=n["block"]),
                         n["inputs"], res.lod_distill, block=n["block"]))
     joint, why = needs_refine(part)
     if joint:
-        new.append(Node(node_name(REFINE), REFINE, cfg.refine, refine_inputs(part), res.refine))
+        new.append(Node(node_name(REFINE), REFINE, cfg.refine, refine_inputs(part), res.refine,
+                        warm=plan.warm.get(node_name(REFINE))))
     else:
         plan.left_out.append({"what": REFINE, "reason": why})
     package_inputs = _scene_inputs()

@@ -250,3 +250,43 @@ def test_a_damaged_mask_is_one_bad_input_naming_the_file(chain, tmp_path, damage
         ld.run(ld.Recipe(block=coarse.id, steps=1), {"scene": chain["scene"], "partition": part,
                                                      **{f"child:{c}": chain["models"][c] for c in coarse.children}},
                tmp_path / "l", log=lambda s: None)
+
+
+# ------------------------------------------------------------------- a visit back (docs/design.md §2.7)
+
+
+def test_frozen_blocks_come_out_as_the_earlier_refinement_had_them(refined, chain, tmp_path):
+    """Input earlier (a model set) and frozen: those blocks' weights and the shared MLP stay the
+    earlier ones byte for byte, so their bakes are the same bytes; the other block trains."""
+    from workers import bake
+
+    earlier, _ = refined
+    ids = sorted(chain["models"])
+    changed = "L0_1_0"
+    frozen = tuple(b for b in ids if b != changed)
+    ins = {**inputs_of(chain), "earlier": earlier}
+    rec = parse(rf.Recipe, {**FAST, "frozen": list(frozen)}, "refine")
+    m = rf.run(rec, ins, tmp_path / "back", log=lambda s: None)
+    assert m["mlp_only"] is None  # no phase 1: the MLP is the earlier one
+    weights = lambda root, b: (root / "blocks" / b / "model.safetensors").read_bytes()  # noqa: E731
+    for b in frozen:
+        assert weights(tmp_path / "back", b) == weights(earlier, b)
+    assert (tmp_path / "back" / "deferred_mlp.safetensors").read_bytes() == (earlier / "deferred_mlp.safetensors").read_bytes()
+    a = load_submodel(tmp_path / "back" / "blocks" / changed).field.state_dict()
+    src = load_submodel(submodel_folder(chain["models"][changed], changed)).field.state_dict()
+    assert any(not torch.equal(a[k], src[k]) for k in a)  # trained from its input, not frozen
+    small = parse(bake.Recipe, {"sparse_grid_resolution": 32, "triplane_resolution": 64, "eval_max_views": 0,
+                                "min_psnr": 0.0}, "bake")
+    digests = []
+    for root in (earlier, tmp_path / "back"):
+        out = tmp_path / f"bake-{len(digests)}"
+        bake.run(small, {"scene": chain["scene"], "partition": chain["partition"],
+                         "submodel": root / "blocks" / frozen[0]}, out)
+        digests.append({p.relative_to(out).as_posix(): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()})
+    assert digests[0] == digests[1]
+    with pytest.raises(BadInput, match="input earlier, which is missing"):
+        rf.run(rec, inputs_of(chain), tmp_path / "none", log=lambda s: None)
+    with pytest.raises(BadInput, match="frozen: L9_9_9 not blocks"):
+        rf.run(parse(rf.Recipe, {**FAST, "frozen": ["L9_9_9"]}, "refine"), ins, tmp_path / "bad", log=lambda s: None)
+    with pytest.raises(BadInput, match="nothing to train"):
+        rf.run(parse(rf.Recipe, {**FAST, "frozen": ids}, "refine"), ins, tmp_path / "all", log=lambda s: None)

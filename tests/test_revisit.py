@@ -397,3 +397,30 @@ def test_warm_start_trains_only_the_changed_blocks_from_their_earlier_submodels(
     assert warm >= 1
     rec = store.get_run("tiny-20250101-000003-1")["nodes"]
     assert any("warm" in (n.get("pinned") or {}) for n in rec.values())
+
+
+def test_a_warm_refinement_freezes_the_blocks_whose_submodels_did_not_change(tmp_path):
+    """The whole graph, then a visit back with both warm starts: refine reads the earlier model set,
+    freezes exactly the blocks whose submodel input is the one it refined then, and their bakes
+    are the first run's bytes."""
+    from test_orchestrator import run_inline
+
+    path = tiny_config(tmp_path, train={"steps": 2, "eval_every": 0, "ckpt_every": 0},
+                       refine={"mlp_steps": 2, "steps": 2, "ckpt_every": 0}, browser_check="off")
+    first, store = run_inline(path, "tiny-20250101-000001-1")
+    back = ("source.synth.revisit=1", "ingest.frame_from=latest", "train.warm_start=true", "train.warm_steps=1",
+            "refine.warm_start=true", "refine.warm_steps=1")
+    cfg, base = config.load(path, sets=back)
+    plan = planmod.build(cfg, base, planmod.resolve_frame(cfg, store))
+    plan.warm = planmod.resolve_warm(cfg, store)
+    assert set(plan.warm) == {n for n in first if n.startswith("train_block[")} | {"refine"}
+    store.begin_run("tiny-20250101-000002-1", {"config": str(path), "name": cfg.name})
+    second = Driver(plan, store, lambda node, folder: planmod.expand(cfg, plan, node, folder),
+                    "tiny-20250101-000002-1", use_ray=False).run()
+    ref = second["refine"]
+    assert ref.state is State.DONE and ref.node.pinned["earlier"].digest == first["refine"].digest
+    same = sorted(k[len("model:"):] for k, v in ref.node.inputs.items() if k.startswith("model:")
+                  and second[v].digest == first[v].digest)
+    assert list(ref.node.recipe.frozen) == same and ref.node.recipe.mlp_steps == 0
+    for b in same:
+        assert second[f"bake[{b}]"].digest == first[f"bake[{b}]"].digest

@@ -48,6 +48,12 @@ at that resolution a level-L texel covers at least one pixel, package's handover
 Near bound of every camera's rays: as train_block, 0.8 x the distance of the nearest visible sparse
 point (``workers.rays.NearBounds``).
 
+A visit back (docs/design.md §2.7): with the optional input ``earlier``, a model set an earlier
+refinement wrote, the shared MLP starts from that one (no phase 1), and the blocks in ``frozen`` are
+taken from it as they are, never trained; when any block is frozen the MLP stays frozen too, so a
+block nothing changed is written with the weights it had, and bakes to the same bytes. The other
+blocks train from their ``model:<id>`` inputs against them.
+
 A partition with at most one block per level has no seams: the planner leaves the stage out
 (``orchestrator.plan.needs_refine``, which also names the inputs and the nodes producing them), and
 the stage refuses it.
@@ -141,9 +147,18 @@ class Recipe:
                                 "colour; rays are built per batch): with more pixels, a uniform random "
                                 "subset that fits (seeded); must hold one batch", 4096.0)
     seed: int = doc("random seed (rays, jitter, backgrounds)", 0)
+    frozen: tuple[str, ...] = doc("blocks taken as they are from the input earlier (a model set an earlier "
+                                  "refinement wrote) and not trained; with any, the shared MLP is the earlier "
+                                  "one, frozen (the orchestrator sets it, refine.warm_start)", ())
+    # a city that changes (docs/design.md §2.7): how the orchestrator builds the graph
+    warm_start: bool = doc("when some block's submodel changed since the newest run of this config, refine "
+                           "from that run's model set (input earlier): the blocks whose submodels did not "
+                           "change frozen as it has them, its MLP, warm_steps joint steps", False, key=False)
+    warm_steps: int = doc("joint steps of a warm-started refinement (no phase 1)", 200, key=False)
 
     def validate(self) -> None:
         check_cache(self, self.rays_per_batch, "rays_per_batch")
+        need(self, self.warm_steps >= 0, "warm_steps", ">= 0")
         need(self, self.mlp_steps >= 0, "mlp_steps", ">= 0")
         need(self, self.mlp_pool >= 1, "mlp_pool", ">= 1")
         need(self, self.mlp_batch >= 1, "mlp_batch", ">= 1")
@@ -214,6 +229,11 @@ class Refiner:
         self.part = Partition.load(inputs["partition"])
         part = self.part
         check_models(part, inputs)
+        earlier = inputs.get("earlier")
+        frozen = set(recipe.frozen)
+        unknown = sorted(frozen - {b.id for b in part.blocks})
+        if unknown:
+            raise BadInput(f"frozen: {', '.join(unknown)} not blocks of the partition")
         owner = assign(block_loads(part, inputs), g.world) if g.world > 1 else [0] * len(part.blocks)
         self.owner = {b.id: w for b, w in zip(part.blocks, owner)}
         self.models = {}
@@ -222,8 +242,9 @@ class Refiner:
         for b in part.blocks:
             if self.owner[b.id] != g.rank:
                 continue
-            folder = submodel_folder(inputs[f"model:{b.id}"], b.id)
-            self.models[b.id] = load_block_model(folder, b, f"model:{b.id}", device)
+            where = "earlier" if b.id in frozen else f"model:{b.id}"
+            folder = submodel_folder(inputs[where], b.id)
+            self.models[b.id] = load_block_model(folder, b, where, device)
             self.src_meta[b.id] = read_json(folder / "model.json", "model.json")
             if b.level == 0:
                 looks[b.id] = read_appearance(folder)
@@ -249,7 +270,7 @@ class Refiner:
         seed = (recipe.seed * 1_000_003 + 7) % (2 ** 63)
         torch.manual_seed(seed)
         self.gen = torch.Generator().manual_seed(seed)
-        self.mlp = None
+        self.mlp, self.mlp_source = None, None
         if not self.lambertian:
             b0 = max(lv0, key=lambda b: (b.n_rays, b.id))
             src = shared[b0.id]
@@ -258,16 +279,22 @@ class Refiner:
                 raise BadInput(f"recipe: mlp_hidden {width} is narrower than the blocks' deferred MLPs "
                                f"({src['hidden']}): mlp_init 'largest' cannot start from one")
             self.mlp = DeferredMLP(width, src["layers"]).to(device)
-            if recipe.mlp_init == "largest":
+            if earlier is not None:  # a visit back: the earlier refinement's MLP (every worker reads it)
+                load_mlp(self.mlp, Path(earlier))
+                self.mlp_source = "earlier"
+            elif recipe.mlp_init == "largest":
                 if b0.id in self.models:
                     embed_mlp(self.mlp, self.models[b0.id].deferred)
                 g.broadcast(list(self.mlp.parameters()), self.owner[b0.id])
-            self.mlp_source = b0.id if recipe.mlp_init == "largest" else "fresh"
+            if earlier is None:
+                self.mlp_source = b0.id if recipe.mlp_init == "largest" else "fresh"
         # fields trainable in phase 2, the blocks' own MLPs never (replaced by the shared one)
         for m in self.models.values():
             freeze(m)
-        self.field_params = {f"{bid}.{n}": p for bid, m in self.models.items() for n, p in m.field.named_parameters()}
-        self.mlp_params = {} if self.mlp is None else {f"mlp.{n}": p for n, p in self.mlp.named_parameters()}
+        self.field_params = {f"{bid}.{n}": p for bid, m in self.models.items() if bid not in frozen
+                             for n, p in m.field.named_parameters()}
+        self.mlp_params = ({} if self.mlp is None or frozen else
+                           {f"mlp.{n}": p for n, p in self.mlp.named_parameters()})
         # data
         self.near = NearBounds(self.scene)
         train = [k for k, c in enumerate(self.scene.cameras) if c.split == "train"]
@@ -459,6 +486,11 @@ class Refiner:
         if self.app_params:
             groups.append({"params": list(self.app_params.values()), "lr": r.appearance_lr,
                            "base_lr": r.appearance_lr})
+        groups = [gr for gr in groups if gr["params"]]
+        if not groups:  # every block frozen, the MLP with them: a visit back that changed no submodel
+            if r.steps:
+                raise BadInput(f"frozen: every block and the MLP are frozen, nothing to train in steps {r.steps}")
+            return None
         return torch.optim.Adam(groups, betas=(0.9, 0.99), eps=1e-15)
 
     def level_of_step(self, step: int) -> int:
@@ -523,7 +555,9 @@ class Refiner:
 def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer | None = None, log=None) -> dict:
     """Refine all submodels jointly with one shared deferred MLP (see the module doc), in this
     process or, with ``recipe.workers`` > 1, on a Ray Train group (:func:`run_group`)."""
-    check_inputs(inputs, "refine", ["scene", "partition"], prefixes=["model:"])
+    check_inputs(inputs, "refine", ["scene", "partition"], optional=["earlier"], prefixes=["model:"])
+    if recipe.frozen and "earlier" not in inputs:
+        raise BadInput(f"frozen: {', '.join(recipe.frozen)} are taken from the input earlier, which is missing")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     _require_seams(Path(inputs["partition"]))
@@ -611,11 +645,12 @@ def refine(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointe
         record(R, results, "before", "before", logw, log, before=True)
     if recipe.simulate_lattice:
         R.use_lattice()
-    if R.phase == 0:
+    if R.phase == 0 and R.mlp_source != "earlier":
         R.set_trainable(False)
         R.phase1(logw)
         R.phase = 1
         record(R, results, "mlp_only", "after phase 1", logw, log)
+    R.phase = max(R.phase, 1)
     steps0 = R.step
     sent0 = g.bytes_sent
     loss, t_train = joint_phase(R, opt, ckpt, digest, results, L, logw, tick)
@@ -774,6 +809,18 @@ def embed_mlp(wide, narrow) -> None:
             a.weight[:, i:] = 0.0
         a.weight[:o, :i] = b.weight
         a.bias[:o] = b.bias
+
+
+def load_mlp(mlp, folder: Path) -> None:
+    """``mlp`` takes the weights of the shared MLP a model set holds (``deferred_mlp.safetensors``,
+    :func:`write_mlp`); BadInput naming the file when there is none or another architecture."""
+    from safetensors.torch import load_file
+
+    path = Path(folder) / "deferred_mlp.safetensors"
+    try:
+        mlp.load_state_dict(load_file(str(path)))
+    except (OSError, RuntimeError) as e:
+        raise BadInput(f"{path}: not this refinement's MLP ({' '.join(str(e).split())[:160]})") from None
 
 
 def write_mlp(out: Path, mlp, extra: dict | None = None) -> None:
