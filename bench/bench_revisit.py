@@ -56,7 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     store_path = (args.store or work / "store").resolve()
     common = ["--store", str(store_path), *[x for kv in args.set for x in ("--set", kv)]]
     first = run_id_of(orchestrator(["run", str(CONFIG), *common], work / "first.log"))
-    warm_sets = [*BACK, "--set", f"ingest.frame_from={first}", "--set", "train.warm_start=true"]
+    warm_sets = [*BACK, "--set", f"ingest.frame_from={first}", "--set", "train.warm_start=true",
+                 "--set", "refine.warm_start=true"]
     plan_text = subprocess.run([sys.executable, "-m", "orchestrator", "plan", str(CONFIG), *common, *warm_sets],
                                cwd=ROOT, capture_output=True, text=True, check=True).stdout
     training = plan_text[plan_text.index("training:"):].split("\n\n")[0]
