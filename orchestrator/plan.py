@@ -355,8 +355,11 @@ def data_changes(now: dict, before: dict | None, pinned: bool) -> str:
     if before is None:
         return "no earlier run of this config gathered it"
     why = []
-    if before.get("block") != now.get("block"):
-        why.append("its cell, z range or local frame moved")
+    a, b = before.get("block") or {}, now.get("block") or {}
+    moved = [what for keys, what in ((("cell",), "cell"), (("z_range",), "z range"), (("center", "scale"), "local frame"))
+             if any(a.get(k) != b.get(k) for k in keys)]
+    if moved:
+        why.append(f"its {' and '.join(moved)} moved")
     for key, what in (("cameras", "photo"), ("eval_views", "held-out photo")):
         a = {c["name"]: c for c in before.get(key, [])}
         b = {c["name"]: c for c in now.get(key, [])}
