@@ -11,7 +11,8 @@ warm run's ``plan`` (which blocks train and why) is printed first.
 
     python bench/bench_revisit.py --work DIR [--store PATH] [--set KEY=VALUE ...] [--write]
 
-Three demo runs (about 40 min on 2 cores, AMD EPYC; a rerun only rescores).
+Three demo runs (about 25 min on 2 cores, AMD EPYC, after the demo itself); WORK/runs.json
+keeps the runs that computed, per set of overrides, so a rerun only rescores.
 """
 
 from __future__ import annotations
@@ -38,6 +39,36 @@ CONFIG = ROOT / "configs" / "toycity.yaml"
 BACK = ["--set", "source.synth.revisit=1"]
 
 
+def scored(store, rec: dict, names: list[str]) -> dict[str, float]:
+    """The packaged scene of run ``rec`` from the scene's cameras ``names`` (the reference renderer,
+    the viewer's LOD cut, full resolution): PSNR against each photo. Package scores a few held-out
+    views; the changed building's new ones are scored here."""
+    from citymath.metrics import psnr_np
+    from workers.ingest import Scene
+    from workers.package import render_view
+
+    site = Path(store.materialize(rec["nodes"][planmod.PACKAGE]["outputs"]))
+    cams = {c.name: c for c in Scene.load(store.materialize(rec["nodes"][planmod.INGEST]["outputs"])).cameras}
+    out = {}
+    for n in names:
+        K, w, h = cams[n].scaled_K(1.0)
+        out[n] = psnr_np(render_view(site, K, cams[n].c2w, w, h)["rgb"], cams[n].load_image())
+    return out
+
+
+def _exists(store, value) -> bool:
+    """A run id whose record is in the store, or the plan's text (any string that is no run id)."""
+    if not value:
+        return False
+    if value.startswith("training:"):
+        return True
+    try:
+        store.get_run(value)
+        return True
+    except Exception:  # noqa: BLE001 - gone or never there: run again
+        return False
+
+
 def counts(rec: dict, stage: str) -> tuple[int, int]:
     """(computed, cached) nodes of ``stage`` in a run record."""
     states = [n.get("state") for n in rec["nodes"].values() if n.get("stage") == stage]
@@ -55,23 +86,35 @@ def main(argv: list[str] | None = None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     store_path = (args.store or work / "store").resolve()
     common = ["--store", str(store_path), *[x for kv in args.set for x in ("--set", kv)]]
-    first = run_id_of(orchestrator(["run", str(CONFIG), *common], work / "first.log"))
-    warm_sets = [*BACK, "--set", f"ingest.frame_from={first}", "--set", "train.warm_start=true",
-                 "--set", "refine.warm_start=true"]
-    plan_text = subprocess.run([sys.executable, "-m", "orchestrator", "plan", str(CONFIG), *common, *warm_sets],
-                               cwd=ROOT, capture_output=True, text=True, check=True).stdout
-    training = plan_text[plan_text.index("training:"):].split("\n\n")[0]
-    print(training)
-    warm = run_id_of(orchestrator(["run", str(CONFIG), *common, *warm_sets], work / "warm.log"))
-    full = run_id_of(orchestrator(["run", str(CONFIG), *common, *BACK], work / "full.log"))
     cfg, base = configmod.load(CONFIG, store=str(store_path))
     store = open_store(cfg, base)
+    # the runs that computed (a rerun of the bench would find every node cached): kept per override set
+    book = work / "runs.json"
+    runs = json.loads(book.read_text()) if book.exists() else {}
+    tag = " ".join(args.set) or "-"
+    ids = runs.get(tag, {})
+    if not all(_exists(store, ids.get(k)) for k in ("first", "warm", "full", "plan")):
+        ids = {"first": run_id_of(orchestrator(["run", str(CONFIG), *common], work / "first.log"))}
+        warm_sets = [*BACK, "--set", f"ingest.frame_from={ids['first']}", "--set", "train.warm_start=true",
+                     "--set", "refine.warm_start=true"]
+        plan_text = subprocess.run([sys.executable, "-m", "orchestrator", "plan", str(CONFIG), *common, *warm_sets],
+                                   cwd=ROOT, capture_output=True, text=True, check=True).stdout
+        ids["plan"] = plan_text[plan_text.index("training:"):].split("\n\n")[0]
+        ids["warm"] = run_id_of(orchestrator(["run", str(CONFIG), *common, *warm_sets], work / "warm.log"))
+        ids["full"] = run_id_of(orchestrator(["run", str(CONFIG), *common, *BACK], work / "full.log"))
+        runs[tag] = ids
+        book.write_text(json.dumps(runs, indent=1, sort_keys=True) + "\n")
+    training = ids["plan"]
+    first, warm, full = ids["first"], ids["warm"], ids["full"]
+    print(training)
     recs = {k: store.get_run(r) for k, r in (("first", first), ("warm", warm), ("full", full))}
     synth_dir = Path(store.materialize(recs["warm"]["nodes"][planmod.SYNTH]["outputs"]))
     visit = json.loads((synth_dir / "synth.json").read_text())["revisit"][0]
     views = {k: package_views(store, r) for k, r in recs.items()}
     old_eval = sorted(views["first"])
-    new_eval = [n for n in visit["eval"] if n in views["warm"] and n in views["full"]]
+    new_eval = list(visit["eval"])
+    for k in ("warm", "full"):
+        views[k].update(scored(store, recs[k], new_eval))
     first_bakes = {n: v["outputs"] for n, v in recs["first"]["nodes"].items() if v.get("stage") == planmod.BAKE}
     rows = []
     for k, r in recs.items():
