@@ -791,6 +791,9 @@ def _gather_cost(wl: _Workload, node) -> tuple[float, float, float]:
 
 def _train_block_cost(wl: _Workload, node) -> tuple[float, float, float]:
     c, big = wl.train[node.block], wl.big
+    if getattr(node, "warm", None) is not None:  # trains warm_steps from its earlier submodel on a miss (§2.7)
+        r, n = dataclasses.replace(wl.cfg.train, steps=wl.cfg.train.warm_steps), wl.by_id[node.block].n_rays
+        c = _memo(wl.memo, ("train-warm", n), train_cost, r, node.resources, n, wl.n_eval_views, wl.w, wl.h)
     wl.notes_by_stage[node.stage] = (
         f"{big['params'] / 1e6:.0f}M params; state {big['state'] / GB:.1f} GB, rays {big['rays'] / GB:.1f} GB, "
         f"activations {big['activations'] / GB:.1f} GB (+{big['transient'] / GB:.1f} transient); "
@@ -815,7 +818,10 @@ def _lod_distill_cost(wl: _Workload, node) -> tuple[float, float, float]:
 
 
 def _refine_cost(wl: _Workload, node) -> tuple[float, float, float]:
-    c = refine_cost(wl.cfg, node.resources, wl.blocks, wl.train_px, wl.n_levels, wl.n_eval_views, wl.w, wl.h)
+    cfg = wl.cfg
+    if getattr(node, "warm", None) is not None:  # from the earlier model set: warm_steps, no phase 1 (§2.7)
+        cfg = dataclasses.replace(cfg, refine=dataclasses.replace(cfg.refine, steps=cfg.refine.warm_steps, mlp_steps=0))
+    c = refine_cost(cfg, node.resources, wl.blocks, wl.train_px, wl.n_levels, wl.n_eval_views, wl.w, wl.h)
     n = c["workers"]
     where = (f"all {len(wl.blocks)} submodels on one device" if n == 1 else
              f"{n} workers (a gang of {n} x resources.refine; memory and time per worker), at most "

@@ -261,6 +261,27 @@ def test_makespan_matches_the_reference_scheduler_on_random_dags():
 
 # ------------------------------------------------------------------------ the graph's shape (plan)
 
+def test_the_cost_model_predicts_warm_starts_at_their_steps():
+    """A train_block or refine node with an earlier artifact to start from (train/refine.warm_start)
+    is predicted at warm_steps (refine without phase 1): what it runs when its own key misses."""
+    from orchestrator import costmodel
+    from orchestrator.costmodel import BlockLoad, graph_nodes
+
+    cfg, base = config.load(TINY, sets=("train.steps=900", "train.warm_steps=100", "refine.steps=600",
+                                         "refine.mlp_steps=500", "refine.warm_steps=50"))
+    three = [BlockLoad("L0_0_0", 0, 1.0), BlockLoad("L0_1_0", 0, 1.0), BlockLoad("L1_0_0", 1, 1.0, ("L0_0_0", "L0_1_0"))]
+    cold = costmodel.predict(cfg, blocks=three, plan=graph_nodes(cfg, three, base))
+    plan = graph_nodes(cfg, three, base)
+    for n in plan.nodes:
+        if n.stage in (planmod.TRAIN_BLOCK, planmod.REFINE):
+            n.warm = planmod.Pinned("r1", n.name, "ab" * 32)
+    warm = costmodel.predict(cfg, blocks=three, plan=plan)
+    secs = lambda p, name: next(t.seconds for t in p.tasks if t.name == name)  # noqa: E731
+    assert secs(warm, "train_block[L0_0_0]") < 0.3 * secs(cold, "train_block[L0_0_0]")
+    assert secs(warm, "refine") < 0.5 * secs(cold, "refine")
+    assert secs(warm, "bake[L0_0_0]") == secs(cold, "bake[L0_0_0]")
+
+
 def test_plan_names_every_node_and_wires_the_submodels():
     from orchestrator.costmodel import BlockLoad, graph_nodes
 
