@@ -297,8 +297,8 @@ def cmd_plan(args) -> int:
                              "name": cfg.name})
     # the prefix and every block's data (gather: cheap, no training), so that each train_block's key
     # is known and the plan can say which blocks are cached and why the others train
-    plan, driver = _driver(cfg, base, store, run_id, use_ray=False, frame=frame,
-                           stages=(planmod.SYNTH, planmod.SFM, planmod.INGEST, planmod.PARTITION, planmod.GATHER))
+    _, driver = _driver(cfg, base, store, run_id, use_ray=False, frame=frame,
+                        stages=(planmod.SYNTH, planmod.SFM, planmod.INGEST, planmod.PARTITION, planmod.GATHER))
     try:
         runs = driver.run()
     except BaseException:
@@ -338,12 +338,10 @@ def _training_lines(cfg, store, plan, runs: dict, pinned: bool) -> str:
     that gathered it (``plan.data_changes``)."""
     from orchestrator import plan as planmod
     from orchestrator.dag import node_key
-    from orchestrator.store import is_plan_record, run_config_name
     from workers.blockdata import DATA_JSON
     from workers.common import read_json
 
-    earlier = [r for r in store.list_runs() if not is_plan_record(r) and r.get("state") == "succeeded"
-               and run_config_name(r) == cfg.name]
+    earlier = planmod.succeeded_runs(store, cfg.name)
     lines, cached = [], 0
     trains = [n for n in plan.nodes if n.stage == planmod.TRAIN_BLOCK]
     for n in trains:

@@ -636,8 +636,8 @@ def predict(cfg, blocks: list[BlockLoad] | None = None, capture: Capture | None 
     n_eval_views = n_eval_views or 1
     image_size = image_size or (capture.width, capture.height)
     plan = plan or graph_nodes(cfg, blocks, base)
-    wl = _workload(cfg, blocks, capture, from_grid, n_eval_views, image_size, min(n_offpath_views, n_eval_views))
-    wl.photo = photo if from_grid else wl.photo
+    wl = _workload(cfg, blocks, capture, from_grid, n_eval_views, image_size, min(n_offpath_views, n_eval_views),
+                   photo if from_grid else (0, 0))
     tasks = [_task(wl, node) for node in plan.nodes]
     stages, warnings = _stage_costs(tasks, cfg.resources, wl.notes_by_stage)
     refine_out = [x["reason"] for x in plan.left_out if x.get("what") == planmod.REFINE]
@@ -681,7 +681,7 @@ class _Workload:
 
 
 def _workload(cfg, blocks: list[BlockLoad], capture: Capture, from_grid: bool, n_eval_views: int,
-              image_size: tuple[int, int], n_offpath: int = 0) -> _Workload:
+              image_size: tuple[int, int], n_offpath: int = 0, photo: tuple[int, int] = (0, 0)) -> _Workload:
     w, h = image_size
     res = cfg.resources
     by_id = {b.id: b for b in blocks}
@@ -703,7 +703,7 @@ def _workload(cfg, blocks: list[BlockLoad], capture: Capture, from_grid: bool, n
                          n_eval_views, w, h) for b in l0}
     big = max(train.values(), key=lambda c: c["seconds"])
     return _Workload(cfg, blocks, by_id, n_levels, n_eval_views, w, h, train_px, all_px, n_img, image_bytes,
-                     device, train, big, memo, n_offpath=n_offpath)
+                     device, train, big, memo, n_offpath=n_offpath, photo=photo)
 
 
 def _task(wl: _Workload, node) -> Task:

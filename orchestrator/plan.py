@@ -77,6 +77,13 @@ class Plan:
 PIN_INPUTS = {INGEST: ("frame", INGEST), PARTITION: ("grid", PARTITION)}
 
 
+def succeeded_runs(store: Store, name: str) -> list[dict]:
+    """The store's succeeded runs (not plans) of config name ``name``, oldest first: what
+    ``frame_from: latest``, warm starts and ``plan``'s reasons look back at."""
+    return [r for r in store.list_runs() if not is_plan_record(r) and r.get("state") == "succeeded"
+            and run_config_name(r) == name]
+
+
 def resolve_frame(cfg: Config, store: Store) -> dict[str, Pinned]:
     """``ingest.frame_from`` as the pinned inputs {input name: Pinned} (empty when unset).
 
@@ -90,8 +97,7 @@ def resolve_frame(cfg: Config, store: Store) -> dict[str, Pinned]:
         return {}
     where = f"ingest.frame_from: {want}"
     if want == "latest":
-        runs = [r for r in store.list_runs() if not is_plan_record(r) and r.get("state") == "succeeded"
-                and run_config_name(r) == cfg.name]
+        runs = succeeded_runs(store, cfg.name)
         if not runs:
             raise BadInput(f"{where}: the store {store.url} has no succeeded run of {cfg.name!r}")
         rec = runs[-1]
@@ -130,9 +136,7 @@ def resolve_warm(cfg: Config, store: Store) -> dict[str, Pinned]:
     if not stages:
         return {}
     found: dict[str, Pinned] = {}
-    runs = [r for r in store.list_runs() if not is_plan_record(r) and r.get("state") == "succeeded"
-            and run_config_name(r) == cfg.name]
-    for rec in reversed(runs):
+    for rec in reversed(succeeded_runs(store, cfg.name)):
         for name, n in (rec.get("nodes") or {}).items():
             if n.get("stage") not in stages or name in found or not n.get("outputs"):
                 continue
@@ -355,11 +359,11 @@ def data_changes(now: dict, before: dict | None, pinned: bool) -> str:
     if before is None:
         return "no earlier run of this config gathered it"
     why = []
-    a, b = before.get("block") or {}, now.get("block") or {}
-    moved = [what for keys, what in ((("cell",), "cell"), (("z_range",), "z range"), (("center", "scale"), "local frame"))
-             if any(a.get(k) != b.get(k) for k in keys)]
-    if moved:
-        why.append(f"its {' and '.join(moved)} moved")
+    was, now_block = before.get("block") or {}, now.get("block") or {}
+    parts = [what for keys, what in ((("cell",), "cell"), (("z_range",), "z range"), (("center", "scale"), "local frame"))
+             if any(was.get(k) != now_block.get(k) for k in keys)]
+    if parts:
+        why.append(f"its {' and '.join(parts)} moved")
     for key, what in (("cameras", "photo"), ("eval_views", "held-out photo")):
         a = {c["name"]: c for c in before.get(key, [])}
         b = {c["name"]: c for c in now.get(key, [])}

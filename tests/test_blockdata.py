@@ -85,6 +85,10 @@ def test_data_of_another_block_or_recipe_is_refused(city, tmp_path):
         blockdata.BlockData.load(tmp_path / "bad")
     assert gather.main(["--scene", str(city["scene"]), "--partition", str(city["partition"]), "--block", "L9_9_9",
                         "--out", str(tmp_path / "none")]) == 2
+    assert not (tmp_path / "none").exists() or not any((tmp_path / "none").iterdir())
+    # train_block takes the data or the scene and partition, not both and not neither
+    for extra in (["--data", str(d), "--scene", str(city["scene"]), "--partition", str(city["partition"])], []):
+        assert tb.main([*extra, "--block", "L0_0_0", "--out", str(tmp_path / "both")]) == 2
 
 
 def _block_boxes(part_dir: Path) -> dict[str, list]:

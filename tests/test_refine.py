@@ -288,5 +288,9 @@ def test_frozen_blocks_come_out_as_the_earlier_refinement_had_them(refined, chai
         rf.run(rec, inputs_of(chain), tmp_path / "none", log=lambda s: None)
     with pytest.raises(BadInput, match="frozen: L9_9_9 not blocks"):
         rf.run(parse(rf.Recipe, {**FAST, "frozen": ["L9_9_9"]}, "refine"), ins, tmp_path / "bad", log=lambda s: None)
+    shutil.copytree(earlier, tmp_path / "no_mlp")
+    (tmp_path / "no_mlp" / "deferred_mlp.safetensors").unlink()
+    with pytest.raises(BadInput, match="deferred_mlp.safetensors: not this refinement's MLP"):
+        rf.run(rec, {**ins, "earlier": tmp_path / "no_mlp"}, tmp_path / "nomlp", log=lambda s: None)
     with pytest.raises(BadInput, match="nothing to train"):
         rf.run(parse(rf.Recipe, {**FAST, "frozen": ids}, "refine"), ins, tmp_path / "all", log=lambda s: None)

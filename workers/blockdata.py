@@ -146,7 +146,7 @@ def gather(scene_dir: Path, partition_dir: Path, block_id: str, recipe, log=prin
     masks = BlockMasks(partition_dir, block_id)
     pts_local = to_local(scene.points, info.center, info.scale) if len(scene.points) else np.zeros((0, 3))
     ground_local = (float(scene.ground_z) - info.center[2]) * info.scale
-    core_cell = 4.0 / recipe.occupancy_resolution
+    core_cell = 4.0 / recipe.occupancy_resolution  # an occupancy cell's side in the core cube [-1, 1]
     heights = HeightField(pts_local, ground_local, 2 * core_cell)
     cams = scene.cameras
     near_of, depth_at = {}, {}  # per camera: near bound, (sorted pixel index, distance) of its sparse depth
@@ -187,9 +187,8 @@ def gather(scene_dir: Path, partition_dir: Path, block_id: str, recipe, log=prin
         px = PixelRays.from_masks(scene, [ci], lambda k: m, lambda k: near / info.scale)
         evals.append(EvalView(cam.name, torch.from_numpy(cam.load_image()).float(), torch.from_numpy(m), px,
                               info.center, info.scale))
-    cell = 2.0 / (recipe.occupancy_resolution / 2)  # occupancy cell size in the core cube
     prior = geometry_prior(OccupancyGrid(recipe.occupancy_resolution, 1.0), pts_local, ground_local,
-                           recipe.prior_margin * cell, recipe.prior_radius * cell)
+                           recipe.prior_margin * core_cell, recipe.prior_radius * core_cell)
     log(f"block {block_id}: {len(rays)} training rays from {len(near_of)} views, "
         f"{len(idx)} with sparse depth; {len(evals)} eval views; {len(pts_local)} points")
     return BlockData(info, ground_local, rays, evals, prior, len(pts_local), recipe_fields(recipe))

@@ -22,7 +22,7 @@ import argparse
 from dataclasses import dataclass
 from pathlib import Path
 
-from workers.blockdata import RECIPE_FIELDS, gather
+from workers.blockdata import gather, recipe_fields
 from workers.common import (BadInput, Checkpointer, add_recipe_args, check_inputs, cli_result, describe, doc,
                             empty_output, load_recipe, need)
 
@@ -52,8 +52,8 @@ class Recipe:
 
 
 def from_train(train, block: str) -> Recipe:
-    """The gather recipe of ``block`` from a train_block recipe (its :data:`RECIPE_FIELDS`)."""
-    return Recipe(block=block, **{f: getattr(train, f) for f in RECIPE_FIELDS})
+    """The gather recipe of ``block`` from a train_block recipe (its ``workers.blockdata.RECIPE_FIELDS``)."""
+    return Recipe(block=block, **recipe_fields(train))
 
 
 def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer | None = None) -> dict:

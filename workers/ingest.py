@@ -213,9 +213,7 @@ class Camera:
         px = _read_pixels(self.image_path())[0]
         if scale != 1.0:
             w, h = self.scaled_size(scale)
-            buf = oiio.ImageBuf(np.ascontiguousarray(px))
-            buf = oiio.ImageBufAlgo.resize(buf, "box", roi=oiio.ROI(0, w, 0, h, 0, 1, 0, 3))
-            px = buf.get_pixels(oiio.FLOAT).reshape(h, w, 3)
+            px = box_resize(px, w, h).get_pixels(oiio.FLOAT).reshape(h, w, 3)
         return np.clip(px, 0.0, 1.0).astype(np.float32, copy=False)
 
     def load_depth(self) -> np.ndarray | None:
@@ -781,14 +779,20 @@ def fit_size(width: int, height: int, max_size: int) -> tuple[int, int]:
     return max(1, round(width * s)), max(1, round(height * s))
 
 
+def box_resize(px: np.ndarray, width: int, height: int) -> "oiio.ImageBuf":
+    """(H, W, 3) pixels resized to ``width`` x ``height`` with a box filter over each output pixel's
+    footprint (an exact mean of k x k pixels for an integer factor k), as an ImageBuf."""
+    buf = oiio.ImageBuf(np.ascontiguousarray(px))
+    return oiio.ImageBufAlgo.resize(buf, "box", roi=oiio.ROI(0, width, 0, height, 0, 1, 0, 3))
+
+
 def downscale_image(src: Path, root: Path, rel: str, width: int, height: int) -> str:
     """Write ``src`` resized to ``width`` x ``height`` (box filter over each output pixel's footprint,
     on the file's encoded values like ``Camera.load_image``) under ``root``; returns its path
     relative to ``root``: ``rel``, with .png appended unless it ends so, for 8- and 16-bit sources (in
     that depth), .exr (float) for float ones, so a downscaled photo is never re-encoded lossily."""
     px, spec = _read_pixels(src)
-    buf = oiio.ImageBuf(np.ascontiguousarray(px))
-    buf = oiio.ImageBufAlgo.resize(buf, "box", roi=oiio.ROI(0, width, 0, height, 0, 1, 0, 3))
+    buf = box_resize(px, width, height)
     base = spec.format.basetype
     fmt, ext = ((oiio.UINT16, ".png") if base == oiio.UINT16 else (oiio.UINT8, ".png")
                 if base in (oiio.UINT8, oiio.INT8) else (oiio.FLOAT, ".exr"))

@@ -286,8 +286,9 @@ class Refiner:
                 if b0.id in self.models:
                     embed_mlp(self.mlp, self.models[b0.id].deferred)
                 g.broadcast(list(self.mlp.parameters()), self.owner[b0.id])
-            if earlier is None:
-                self.mlp_source = b0.id if recipe.mlp_init == "largest" else "fresh"
+                self.mlp_source = b0.id
+            else:
+                self.mlp_source = "fresh"
         # fields trainable in phase 2, the blocks' own MLPs never (replaced by the shared one)
         for m in self.models.values():
             freeze(m)
