@@ -90,7 +90,7 @@ def test_rerun_hits_cache_and_recipe_change_recomputes_only_dependents(tmp_path,
     assert set(rows) == {"train_block[L0_0_0]", "train_block[L0_1_0]"}
     for name, cols in rows.items():
         assert cols[1] == "cached" and float(cols[3]) >= 0 and float(cols[5]) > 0  # pred_s, pred_gb: numbers, not "-"
-        assert float(cols[4]) == pytest.approx(first[name].usage["peak_rss_gb"], abs=0.005)  # peak_gb
+        assert float(cols[4]) == pytest.approx(first[name].usage["peak_rss_gb"], abs=0.005 + 1e-9)  # peak_gb, printed to 0.01
     # A bake setting reruns the bakes; the package reruns only if a baked artifact changed
     # (content addressing cuts off downstream work when a new recipe gives the same bytes).
     path = tiny_config(tmp_path, bake={"alpha_threshold": 0.02, "plane_dilation": 3})
