@@ -112,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     visit = json.loads((synth_dir / "synth.json").read_text())["revisit"][0]
     views = {k: package_views(store, r) for k, r in recs.items()}
     old_eval = sorted(views["first"])
+    unchanged = [n for n in old_eval if n not in set(visit["stale"])]  # views that do not see the building
     new_eval = list(visit["eval"])
     for k in ("warm", "full"):
         views[k].update(scored(store, recs[k], new_eval))
@@ -122,8 +123,9 @@ def main(argv: list[str] | None = None) -> int:
         same = sum(1 for n, v in r["nodes"].items() if v.get("stage") == planmod.BAKE and first_bakes.get(n) == v["outputs"])
         new = f"{np.mean([views[k][n] for n in new_eval]):.2f}" if k != "first" and new_eval else "-"
         old = np.mean([views[k][n] for n in old_eval if n in views[k]])
+        kept = f"{np.mean([views[k][n] for n in unchanged]):.2f}" if unchanged else "-"
         wall = r["finished"] - r["created"]
-        rows.append(f"| {k} | `{r['run_id']}` | {tc} / {tk} | {wall:.0f} | {old:.2f} | {new} | "
+        rows.append(f"| {k} | `{r['run_id']}` | {tc} / {tk} | {wall:.0f} | {old:.2f} | {kept} | {new} | "
                     f"{same} of {len(first_bakes)} |")
     sets = "".join(f" --set {kv}" for kv in args.set)
     text = (f"{HEADING}\n\n`python bench/bench_revisit.py --work DIR{sets}` ({cpu_model()}). The demo city, then a visit "
@@ -132,10 +134,12 @@ def main(argv: list[str] | None = None) -> int:
             f"{', '.join(visit['eval'])}) on the first run's frame with warm starts, and the same visit back "
             "without the pin (every block from scratch). Baked scene, PSNR at full resolution; old views: the first "
             "visit's held-out photos (the changed building is in some of them, as it now stands only in the new "
-            "photos); new views: the held-out new photos of the changed building.\n\n"
+            f"photos); unchanged views: the {len(unchanged)} of them that do not see it; new views: the held-out new "
+            "photos of the changed building.\n\n"
             "The warm run's plan:\n\n```\n" + training + "\n```\n\n"
-            "| run | id | train_block computed / cached | wall s | old views dB | new views dB | bakes identical to the first run's |\n"
-            "| --- | --- | --- | --- | --- | --- | --- |\n" + "\n".join(rows) + "\n")
+            "| run | id | train_block computed / cached | wall s | old views dB | unchanged views dB | new views dB | "
+            "bakes identical to the first run's |\n"
+            "| --- | --- | --- | --- | --- | --- | --- | --- |\n" + "\n".join(rows) + "\n")
     print(text)
     if args.write:
         write_section(HEADING, text)

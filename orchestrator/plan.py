@@ -153,7 +153,8 @@ def warm_node(node: Node, digests: dict[str, str], earlier: Callable[[str], dict
     that run's record): its earlier artifact as a pinned input and its warm steps, so its key says
     both. ``digests``: the node's input digests by input name.
 
-    - train_block: input ``warm`` (the block's earlier submodel), ``steps`` = ``warm_steps``;
+    - train_block: input ``warm`` (the block's earlier submodel) and, when that run gathered the
+      block, ``warm_data`` (the data it trained on: which photos are fresh), ``steps`` = ``warm_steps``;
     - refine: input ``earlier`` (the earlier model set), ``frozen`` = the blocks whose ``model:<id>``
       input is the artifact that run refined (their producer's output then), ``steps`` =
       ``warm_steps`` (0 when every block is frozen), no phase 1.
@@ -165,9 +166,14 @@ def warm_node(node: Node, digests: dict[str, str], earlier: Callable[[str], dict
     >>> w = warm_node(n, {"data": "cd" * 32}, lambda run_id: {})
     >>> w.recipe.steps, sorted(w.pinned), w.warm
     (200, ['warm'], None)
+    >>> rec = {"nodes": {"gather[L0_0_0]": {"outputs": "ef" * 32}}}
+    >>> w = warm_node(n, {"data": "cd" * 32}, lambda run_id: rec)
+    >>> sorted(w.pinned), w.pinned["warm_data"].node
+    (['warm', 'warm_data'], 'gather[L0_0_0]')
     """
     assert node.warm is not None
     r = node.recipe
+    extra: dict[str, Pinned] = {}
     if node.stage == REFINE:
         before = earlier(node.warm.run_id).get("nodes", {})
         frozen = tuple(sorted(
@@ -179,7 +185,10 @@ def warm_node(node: Node, digests: dict[str, str], earlier: Callable[[str], dict
         name = "earlier"
     else:
         recipe, name = dataclasses.replace(r, steps=r.warm_steps), "warm"
-    return dataclasses.replace(node, recipe=recipe, pinned={**node.pinned, name: node.warm}, warm=None)
+        gathered = (earlier(node.warm.run_id).get("nodes", {}).get(node_name(GATHER, node.block)) or {}).get("outputs")
+        if gathered:
+            extra = {"warm_data": Pinned(node.warm.run_id, node_name(GATHER, node.block), gathered)}
+    return dataclasses.replace(node, recipe=recipe, pinned={**node.pinned, name: node.warm, **extra}, warm=None)
 
 
 def build(cfg: Config, base: Path, frame: dict[str, Pinned] | None = None) -> Plan:

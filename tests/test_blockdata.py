@@ -143,3 +143,52 @@ def test_a_warm_start_begins_from_the_earlier_submodel(city, tmp_path, monkeypat
     with pytest.raises(BadInput, match="block 'L0_0_0', expected 'L0_1_0'"):
         tb.run(recipe(block="L0_1_0", steps=1), {"data": gathered(city, tmp_path / "d1", "L0_1_0"),
                                                  "warm": tmp_path / "cold"}, tmp_path / "elsewhere")
+
+
+def _with_cameras(data: blockdata.BlockData, cams: list, rgb8: torch.Tensor) -> blockdata.BlockData:
+    px = data.rays.pixels
+    pixels = blockdata.PixelRays(cams, px.starts, px.pix, rgb8, px.near.numpy())
+    rays = blockdata.Rays(pixels, data.rays.center, data.rays.scale, data.rays.depth_idx, data.rays.depth_s)
+    return dataclasses.replace(data, rays=rays)
+
+
+def test_fresh_cameras_are_the_photos_new_moved_or_reshot_since_the_earlier_data(city, tmp_path):
+    """A warm start's fresh photos: the same data has none; a camera moved (its pose) or re-shot (a
+    colour at a pixel both hold) is fresh, and so is every camera an earlier data lacks."""
+    data = blockdata.BlockData.load(gathered(city, tmp_path / "d"))
+    px = data.rays.pixels
+    assert len(px.cams) >= 3
+    assert blockdata.fresh_cameras(data, data) == []
+    cams = list(px.cams)
+    c2w = cams[0].c2w.copy()
+    c2w[0, 3] += 1e-9
+    cams[0] = dataclasses.replace(cams[0], c2w=c2w)
+    rgb8 = px.rgb8.clone()
+    rgb8[int(px.starts[2])] ^= 1  # one bit of one pixel of the third photo
+    assert blockdata.fresh_cameras(_with_cameras(data, cams, rgb8), data) == [0, 2]
+    renamed = [dataclasses.replace(c, name=f"x{c.name}") if k == 1 else c for k, c in enumerate(px.cams)]
+    assert blockdata.fresh_cameras(_with_cameras(data, renamed, px.rgb8), data) == [1]
+
+
+def test_a_warm_start_draws_its_fresh_share_from_the_fresh_photos(city, tmp_path):
+    """warm_fresh_share of each batch from the fresh cameras' rays, the rest uniform; without fresh
+    cameras, or trained cold, the draws are the uniform ones, bit for bit."""
+    data = blockdata.BlockData.load(gathered(city, tmp_path / "d"))
+    px = data.rays.pixels
+    cpu = torch.device("cpu")
+
+    def draws(rec, warm, fresh):
+        t = tb.Trainer(rec, data.info, data.rays, data.evals, data.prior, cpu, lambda s: None, warm=warm, fresh=fresh)
+        return t.draw(1000)
+
+    rec = recipe(warm_fresh_share=0.25)
+    fresh = [1, 3] if len(px.cams) > 3 else [1]
+    idx = draws(rec, True, fresh)
+    slot = px.camera_of(idx)
+    assert torch.isin(slot[:250], torch.tensor(fresh)).all()
+    for k in fresh:  # each fresh photo in its share of the fresh rays
+        assert (slot[:250] == k).any()
+    assert not torch.isin(slot[250:], torch.tensor(fresh)).all()
+    uniform = draws(rec, False, fresh)
+    assert torch.equal(uniform, draws(rec, True, []))
+    assert torch.equal(uniform, draws(recipe(warm_fresh_share=0.0), True, fresh))

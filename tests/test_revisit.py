@@ -381,7 +381,9 @@ def test_warm_start_trains_only_the_changed_blocks_from_their_earlier_submodels(
     back = ("source.synth.revisit=1", "ingest.frame_from=latest", "train.warm_start=true", "train.warm_steps=1")
     second = train_prefix(path, "tiny-20250101-000003-1", back)
     store = Store(config.load(path)[0].store.url)
-    warm = 0
+    warm = fresh = 0
+    new_photos = set(json.loads((store.materialize(second["synth"].digest) / "synth.json").read_text())
+                     ["revisit"][0]["views"])
     for name, r in second.items():
         if not name.startswith("train_block["):
             continue
@@ -391,10 +393,15 @@ def test_warm_start_trains_only_the_changed_blocks_from_their_earlier_submodels(
         assert r.state is State.DONE and r.node.recipe.steps == 1
         # the newest run that has the block's submodel: the second, which found it in the store
         assert r.node.pinned["warm"] == planmod.Pinned("tiny-20250101-000002-1", name, first[name].digest)
+        gname = name.replace("train_block", "gather")
+        assert r.node.pinned["warm_data"] == planmod.Pinned("tiny-20250101-000002-1", gname, first[gname].digest)
         meta = json.loads((store.materialize(r.digest) / "model.json").read_text())
         assert meta["metrics"]["steps"] == 1
+        start = json.loads((store.materialize(r.digest) / "log.jsonl").read_text().splitlines()[0])
+        fresh += bool(start["fresh_photos"])
+        assert set(start["fresh_photos"]) <= new_photos
         warm += 1
-    assert warm >= 1
+    assert warm >= 1 and fresh >= 1  # the new photos, fresh to the blocks they see
     rec = store.get_run("tiny-20250101-000003-1")["nodes"]
     assert any("warm" in (n.get("pinned") or {}) for n in rec.values())
 

@@ -276,6 +276,39 @@ class BlockData:
         return cls(info, float(meta["ground_local"]), rays, evals, prior, int(meta["n_points"]), meta["recipe"])
 
 
+def fresh_cameras(now: BlockData, before: BlockData) -> list[int]:
+    """Slots of ``now``'s training cameras that ``before`` (the data an earlier submodel of the
+    block trained on) did not hold as they are now: a new name, another pose or intrinsics, or
+    another colour at a pixel both hold (the photo re-shot). Pixels only one of them holds do not
+    count: a pixel budget (``cache_pixels``) draws another subset of a photo when the photo count
+    changes (docs/design.md §2.7).
+
+    >>> from workers.ingest import Camera
+    >>> cam = lambda n, x=0.0: Camera(n, 2, 1, 1.0, 1.0, 1.0, 0.5, np.array([[1, 0, 0, x], [0, 1, 0, 0], [0, 0, 1, 0.0]]))
+    >>> def data(cams, rgb):
+    ...     px = PixelRays(cams, torch.arange(0, 2 * len(cams) + 1, 2), torch.tensor([0, 1] * len(cams)),
+    ...                    torch.tensor(rgb, dtype=torch.uint8), np.ones(len(cams)))
+    ...     return BlockData(None, 0.0, Rays(px, np.zeros(3), 1.0, torch.zeros(0), torch.zeros(0)), [], None, 0, {})
+    >>> before = data([cam("a"), cam("b"), cam("c")], [[0, 0, 0]] * 6)
+    >>> fresh_cameras(data([cam("a"), cam("b", 1.0), cam("c"), cam("d")], [[0, 0, 0]] * 5 + [[9, 0, 0]] + [[0, 0, 0]] * 2), before)
+    [1, 2, 3]
+    """
+    was = before.rays.pixels
+    slot = {c.name: k for k, c in enumerate(was.cams)}
+    px = now.rays.pixels
+    out = []
+    for k, c in enumerate(px.cams):
+        j = slot.get(c.name)
+        if j is None or _camera_json(was.cams[j]) != _camera_json(c):
+            out.append(k)
+            continue
+        a, b = slice(int(px.starts[k]), int(px.starts[k + 1])), slice(int(was.starts[j]), int(was.starts[j + 1]))
+        _, ia, ib = np.intersect1d(px.pix[a].numpy(), was.pix[b].numpy(), assume_unique=True, return_indices=True)
+        if not np.array_equal(px.rgb8[a].numpy()[ia], was.rgb8[b].numpy()[ib]):
+            out.append(k)
+    return out
+
+
 def _camera_json(c) -> dict:
     return {"name": c.name, "width": int(c.width), "height": int(c.height), "fx": float(c.fx), "fy": float(c.fy),
             "cx": float(c.cx), "cy": float(c.cy), "c2w": np.asarray(c.c2w, dtype=np.float64).tolist()}

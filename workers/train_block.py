@@ -35,7 +35,11 @@ each line with step, wall time and process CPU time.
 
 Warm start (optional input ``warm``: an earlier submodel of the block, same local frame and field
 architecture): the field starts from its weights, every hash level from the first step; the prior,
-the occupancy grid and Adam start afresh (docs/design.md §2.7).
+the occupancy grid and Adam start afresh (docs/design.md §2.7). With input ``warm_data`` too (the
+data that submodel trained on) the photos it never saw, new or re-shot (``blockdata.fresh_cameras``),
+fill ``warm_fresh_share`` of each batch and the rest is drawn over all the block's rays: the few
+photos of what changed are not outvoted by the many that trained the earlier submodel, which are
+replayed so that what did not change is kept.
 
 Checkpoints (``ckpt.save`` every ``ckpt_every`` steps; one ``state.safetensors`` with the model's
 state dict, Adam state, occupancy grid, RNG states, step, wall time, and the log so far) make a
@@ -71,7 +75,7 @@ import torch
 
 from workers.common import (BadInput, Checkpointer, FolderCheckpointer, add_recipe_args, check_inputs, cli_result,
                             describe, doc, empty_output, load_recipe, need, num, to_dict, write_json)
-from workers.blockdata import BlockData, BlockInfo, EvalView, Rays, gather, recipe_fields
+from workers.blockdata import BlockData, BlockInfo, EvalView, Rays, fresh_cameras, gather, recipe_fields
 from workers.rays import check_cache
 from workers.submodel import (APPEARANCE_FILE, Heartbeat, Log, adam_tensors, configure, level_schedule, load_block_model,
                               lr_schedule,
@@ -168,11 +172,15 @@ class Recipe:
                            "that run's submodel of it (input warm), for warm_steps steps; a block whose "
                            "data did not change is a cache hit either way", False, key=False)
     warm_steps: int = doc("steps of a warm-started block (all hash levels from the start)", 300, key=False)
+    warm_fresh_share: float = doc("share of each batch of a warm-started block drawn from its fresh photos "
+                                  "(new or re-shot since the earlier submodel, input warm_data); the rest is "
+                                  "uniform over all its rays, the earlier photos replayed. 0: uniform", 0.5)
 
     def validate(self) -> None:
         check_cache(self, self.rays_per_batch, "rays_per_batch")
         need(self, self.steps >= 1, "steps", "at least 1")
         need(self, self.warm_steps >= 1, "warm_steps", "at least 1")
+        need(self, 0 <= self.warm_fresh_share <= 1, "warm_fresh_share", "a share in [0, 1]")
         need(self, self.rays_per_batch >= 1, "rays_per_batch", "at least 1")
         need(self, self.samples >= 8, "samples", "at least 8")
         need(self, self.grid_resolution >= 2, "grid_resolution", "at least 2")
@@ -214,7 +222,7 @@ class Recipe:
 
 class Trainer:
     def __init__(self, recipe: Recipe, info: BlockInfo, rays: Rays, evals: list[EvalView], prior: torch.Tensor,
-                 device: torch.device, log=print, warm: bool = False):
+                 device: torch.device, log=print, warm: bool = False, fresh: list[int] = ()):
         from citymath.field import SubModel
 
         self.recipe = recipe
@@ -233,6 +241,11 @@ class Trainer:
         self.prior = prior
         self.rays = rays
         self.evals = evals
+        # the rays of the photos the earlier submodel never saw (a warm start's fresh cameras): their
+        # ranges in the pixel array, drawn at warm_fresh_share of each batch (docs/design.md §2.7)
+        st = rays.pixels.starts
+        self.fresh_lo = torch.tensor([int(st[k]) for k in fresh], dtype=torch.int64)
+        self.fresh_n = torch.tensor([int(st[k + 1] - st[k]) for k in fresh], dtype=torch.int64)
         params = [p for p in self.model.parameters() if p.requires_grad]
         groups = [{"params": params, "lr_scale": 1.0}]
         self.appearance = None
@@ -285,7 +298,7 @@ class Trainer:
             g["lr"] = self.lr_at(step) * g["lr_scale"]
         n = r.rays_per_batch
         g = self.gen
-        idx = torch.randint(0, len(self.rays), (n,), generator=g)
+        idx = self.draw(n)
         jitter = torch.rand(n, generator=g, dtype=torch.float64)
         bg = torch.rand(n, 3, generator=g) if r.random_background else torch.ones(n, 3)
         sp = occ.random_points(r.sparsity_points, g) if r.sparsity_weight > 0 and r.sparsity_points > 0 else None
@@ -334,6 +347,21 @@ class Trainer:
         if not math.isfinite(lv):
             raise FloatingPointError(f"block {self.info.id}: loss is {lv} at step {step}")
         return lv
+
+    def draw(self, n: int) -> torch.Tensor:
+        """n ray indices: uniform over the block's rays; with fresh cameras (a warm start on new
+        photos) the first ``round(warm_fresh_share * n)`` uniform over the fresh cameras' rays
+        instead, so the few photos of what changed are not outvoted by the many that trained the
+        earlier submodel."""
+        idx = torch.randint(0, len(self.rays), (n,), generator=self.gen)
+        k = round(self.recipe.warm_fresh_share * n) if self.warm else 0
+        total = int(self.fresh_n.sum())
+        if k and total:
+            u = torch.randint(0, total, (k,), generator=self.gen)
+            ends = torch.cumsum(self.fresh_n, 0)
+            cam = torch.searchsorted(ends, u, right=True)
+            idx[:k] = self.fresh_lo[cam] + u - (ends[cam] - self.fresh_n[cam])
+        return idx
 
     def probe_points(self, n: int) -> torch.Tensor:
         """n random points, each in a random cell of the prior (jittered within the cell)."""
@@ -463,7 +491,7 @@ def load_data(recipe: Recipe, inputs: dict[str, Path], log=print) -> BlockData:
     orchestrator runs so that this stage's key follows the block's data alone), or gathered here from
     inputs ``scene`` and ``partition`` (standalone). The same data either way, bit for bit."""
     if "data" in inputs:
-        check_inputs(inputs, "train_block", ["data"], optional=["warm"])
+        check_inputs(inputs, "train_block", ["data"], optional=["warm", "warm_data"])
         data = BlockData.load(Path(inputs["data"]))
         if data.info.id != recipe.block:
             raise BadInput(f"{Path(inputs['data'])}: data of block {data.info.id!r}, expected {recipe.block!r}")
@@ -472,7 +500,7 @@ def load_data(recipe: Recipe, inputs: dict[str, Path], log=print) -> BlockData:
         if diff:
             raise BadInput(f"{Path(inputs['data'])}: gathered with another recipe: {', '.join(diff)}")
         return data
-    check_inputs(inputs, "train_block", ["scene", "partition"], optional=["warm"])
+    check_inputs(inputs, "train_block", ["scene", "partition"], optional=["warm", "warm_data"])
     return gather(Path(inputs["scene"]), Path(inputs["partition"]), recipe.block, recipe, log)
 
 
@@ -492,7 +520,10 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     out.mkdir(parents=True, exist_ok=True)
     threads, device = configure()
     info, rays, evals = data.info, data.rays, data.evals
-    trainer = Trainer(recipe, info, rays, evals, data.prior, device, log, warm="warm" in inputs)
+    # the photos the earlier submodel never saw, drawn at warm_fresh_share (docs/design.md §2.7)
+    fresh = (fresh_cameras(data, BlockData.load(Path(inputs["warm_data"])))
+             if "warm" in inputs and "warm_data" in inputs else [])
+    trainer = Trainer(recipe, info, rays, evals, data.prior, device, log, warm="warm" in inputs, fresh=fresh)
     resumed = False
     if ckpt is not None:
         latest = ckpt.latest()
@@ -507,7 +538,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
             trainer.event({"event": "resumed", "from_step": trainer.step})
         else:
             trainer.event({"event": "start", "block": info.id, "rays": len(rays), "eval_views": len(evals),
-                           "warm": trainer.warm,
+                           "warm": trainer.warm, "fresh_photos": [rays.pixels.cams[k].name for k in fresh],
                            "threads": threads, "device": str(device), "setup_s": round(setup_s, 3),
                            "prior_occupied": float(trainer.prior.float().mean())})
         r = recipe
@@ -593,6 +624,8 @@ def main(argv: list[str] | None = None) -> int:
     add_recipe_args(ap, "train")
     ap.add_argument("--warm", type=Path, help="an earlier submodel of the block to start from (recipe steps, "
                                               "all hash levels from the start)")
+    ap.add_argument("--warm-data", type=Path, help="with --warm: the data folder (python -m workers.gather) that "
+                                                   "submodel trained on; its photos set which are fresh")
     ap.add_argument("--ckpt", type=Path, help="checkpoint folder: resume from its latest checkpoint, save to it")
     ap.add_argument("--threads", type=int, help="torch threads (default: OMP_NUM_THREADS or all usable CPUs)")
     args = ap.parse_args(argv)
@@ -606,7 +639,10 @@ def main(argv: list[str] | None = None) -> int:
         if (args.data is None) == (args.scene is None or args.partition is None):
             raise BadInput("give --data, or --scene and --partition")
         inputs = {"data": args.data} if args.data else {"scene": args.scene, "partition": args.partition}
-        return run(recipe, {**inputs, **({"warm": args.warm} if args.warm else {})}, out, ck)
+        if args.warm_data and not args.warm:
+            raise BadInput("--warm-data: only with --warm (the submodel that trained on it)")
+        extra = {k: v for k, v in (("warm", args.warm), ("warm_data", args.warm_data)) if v}
+        return run(recipe, {**inputs, **extra}, out, ck)
 
     return cli_result(body)
 
