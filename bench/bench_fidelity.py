@@ -25,7 +25,6 @@ config); ``--write`` replaces this benchmark's section of docs/benchmarks.md.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path

@@ -98,7 +98,6 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from citymath.contraction import contract, uncontract
 from citymath.deferred_mlp import encode_direction
 
 __all__ = [

@@ -32,8 +32,6 @@ from dataclasses import dataclass
 
 import torch
 
-from citymath.contraction import contract
-
 __all__ = ["RaySegments", "ray_segments", "Samples", "sample_rays", "OccupancyGrid", "contracted_distance"]
 
 

@@ -2,7 +2,6 @@
 progress lines), without a cluster: fake clocks, fake drivers, a run record."""
 
 import io
-import json
 import re
 from types import SimpleNamespace
 

@@ -110,7 +110,6 @@ def superset(world: World, n_new: int = 8) -> World:
     Rs = np.array([look_at(C, corner) for C in Cs])
     extra = np.column_stack([corner[0] + rng.uniform(-12, 12, 600), corner[1] + rng.uniform(-12, 12, 600),
                              rng.uniform(0.0, 20.0, 600)])
-    n = len(world.names)
     return World(world.names + [f"new_{k:03d}.png" for k in range(n_new)],
                  np.concatenate([world.sizes, world.sizes[:n_new]]), np.concatenate([world.intr, world.intr[:n_new]]),
                  np.concatenate([world.R, Rs]), np.concatenate([world.C, Cs]),
