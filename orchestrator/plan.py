@@ -154,7 +154,8 @@ def warm_node(node: Node, digests: dict[str, str], earlier: Callable[[str], dict
     both. ``digests``: the node's input digests by input name.
 
     - train_block: input ``warm`` (the block's earlier submodel) and, when that run gathered the
-      block, ``warm_data`` (the data it trained on: which photos are fresh), ``steps`` = ``warm_steps``;
+      block, ``warm_data`` (the data it trained on: which photos are fresh), ``steps`` = ``warm_steps``,
+      ``fresh_share`` = ``warm_fresh_share``;
     - refine: input ``earlier`` (the earlier model set), ``frozen`` = the blocks whose ``model:<id>``
       input is the artifact that run refined (their producer's output then), ``steps`` =
       ``warm_steps`` (0 when every block is frozen), no phase 1.
@@ -164,8 +165,8 @@ def warm_node(node: Node, digests: dict[str, str], earlier: Callable[[str], dict
     >>> n = Node("train_block[L0_0_0]", TRAIN_BLOCK, Recipe(block="L0_0_0", steps=900, warm_steps=200),
     ...          {"data": "gather[L0_0_0]"}, Resources(), "L0_0_0", warm=Pinned("r1", "train_block[L0_0_0]", "ab" * 32))
     >>> w = warm_node(n, {"data": "cd" * 32}, lambda run_id: {})
-    >>> w.recipe.steps, sorted(w.pinned), w.warm
-    (200, ['warm'], None)
+    >>> w.recipe.steps, w.recipe.fresh_share, sorted(w.pinned), w.warm
+    (200, 0.5, ['warm'], None)
     >>> rec = {"nodes": {"gather[L0_0_0]": {"outputs": "ef" * 32}}}
     >>> w = warm_node(n, {"data": "cd" * 32}, lambda run_id: rec)
     >>> sorted(w.pinned), w.pinned["warm_data"].node
@@ -184,7 +185,7 @@ def warm_node(node: Node, digests: dict[str, str], earlier: Callable[[str], dict
                                      steps=0 if len(frozen) == n_models else r.warm_steps)
         name = "earlier"
     else:
-        recipe, name = dataclasses.replace(r, steps=r.warm_steps), "warm"
+        recipe, name = dataclasses.replace(r, steps=r.warm_steps, fresh_share=r.warm_fresh_share), "warm"
         gathered = (earlier(node.warm.run_id).get("nodes", {}).get(node_name(GATHER, node.block)) or {}).get("outputs")
         if gathered:
             extra = {"warm_data": Pinned(node.warm.run_id, node_name(GATHER, node.block), gathered)}

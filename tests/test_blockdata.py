@@ -171,7 +171,7 @@ def test_fresh_cameras_are_the_photos_new_moved_or_reshot_since_the_earlier_data
 
 
 def test_a_warm_start_draws_its_fresh_share_from_the_fresh_photos(city, tmp_path):
-    """warm_fresh_share of each batch from the fresh cameras' rays, the rest uniform; without fresh
+    """fresh_share of each batch from the fresh cameras' rays, the rest uniform; without fresh
     cameras, or trained cold, the draws are the uniform ones, bit for bit."""
     data = blockdata.BlockData.load(gathered(city, tmp_path / "d"))
     px = data.rays.pixels
@@ -181,7 +181,7 @@ def test_a_warm_start_draws_its_fresh_share_from_the_fresh_photos(city, tmp_path
         t = tb.Trainer(rec, data.info, data.rays, data.evals, data.prior, cpu, lambda s: None, warm=warm, fresh=fresh)
         return t.draw(1000)
 
-    rec = recipe(warm_fresh_share=0.25)
+    rec = recipe(fresh_share=0.25)
     fresh = [1, 3] if len(px.cams) > 3 else [1]
     idx = draws(rec, True, fresh)
     slot = px.camera_of(idx)
@@ -191,4 +191,4 @@ def test_a_warm_start_draws_its_fresh_share_from_the_fresh_photos(city, tmp_path
     assert not torch.isin(slot[250:], torch.tensor(fresh)).all()
     uniform = draws(rec, False, fresh)
     assert torch.equal(uniform, draws(rec, True, []))
-    assert torch.equal(uniform, draws(recipe(warm_fresh_share=0.0), True, fresh))
+    assert torch.equal(uniform, draws(recipe(fresh_share=0.0), True, fresh))

@@ -375,8 +375,8 @@ def test_warm_start_trains_only_the_changed_blocks_from_their_earlier_submodels(
     path = tiny_config(tmp_path, train={"steps": 2, "eval_every": 0, "ckpt_every": 0})
     r1 = "tiny-20250101-000001-1"
     first = train_prefix(path, r1)
-    again = train_prefix(path, "tiny-20250101-000002-1", ("train.warm_start=true",))
-    assert all(r.state is State.CACHED for r in again.values())  # nothing changed: warm_start changes no key
+    again = train_prefix(path, "tiny-20250101-000002-1", ("train.warm_start=true", "train.warm_fresh_share=0.3"))
+    assert all(r.state is State.CACHED for r in again.values())  # nothing changed: the warm knobs change no key
     back = ("source.synth.revisit=1", "ingest.frame_from=latest", "train.warm_start=true", "train.warm_steps=1")
     second = train_prefix(path, "tiny-20250101-000003-1", back)
     store = Store(config.load(path)[0].store.url)
@@ -390,6 +390,7 @@ def test_warm_start_trains_only_the_changed_blocks_from_their_earlier_submodels(
             assert second[name.replace("train_block", "gather")].digest == first[name.replace("train_block", "gather")].digest
             continue
         assert r.state is State.DONE and r.node.recipe.steps == 1
+        assert r.node.recipe.fresh_share == 0.5 and first[name].node.recipe.fresh_share == 0.0
         # the newest run that has the block's submodel: the second, which found it in the store
         assert r.node.pinned["warm"] == planmod.Pinned("tiny-20250101-000002-1", name, first[name].digest)
         gname = name.replace("train_block", "gather")

@@ -37,7 +37,7 @@ Warm start (optional input ``warm``: an earlier submodel of the block, same loca
 architecture): the field starts from its weights, every hash level from the first step; the prior,
 the occupancy grid and Adam start afresh (docs/design.md §2.7). With input ``warm_data`` too (the
 data that submodel trained on) the photos it never saw, new or re-shot (``blockdata.fresh_cameras``),
-fill ``warm_fresh_share`` of each batch and the rest is drawn over all the block's rays: the few
+fill ``fresh_share`` of each batch (the orchestrator's warm form sets it to ``warm_fresh_share``) and the rest is drawn over all the block's rays: the few
 photos of what changed are not outvoted by the many that trained the earlier submodel, which are
 replayed so that what did not change is kept.
 
@@ -173,14 +173,19 @@ class Recipe:
                            "data did not change is a cache hit either way", False, key=False)
     warm_steps: int = doc("steps of a warm-started block (all hash levels from the start)", 300, key=False)
     warm_fresh_share: float = doc("share of each batch of a warm-started block drawn from its fresh photos "
-                                  "(new or re-shot since the earlier submodel, input warm_data); the rest is "
-                                  "uniform over all its rays, the earlier photos replayed. 0: uniform", 0.5)
+                                  "(new or re-shot since the earlier submodel); the rest is uniform over all "
+                                  "its rays, the earlier photos replayed. The warm form's fresh_share", 0.5,
+                                  key=False)
+    fresh_share: float = doc("share of each batch drawn from the fresh photos, those the data of input "
+                             "warm_data lacks (only with inputs warm and warm_data); the orchestrator sets "
+                             "it to warm_fresh_share in a warm start. 0: uniform", 0.0)
 
     def validate(self) -> None:
         check_cache(self, self.rays_per_batch, "rays_per_batch")
         need(self, self.steps >= 1, "steps", "at least 1")
         need(self, self.warm_steps >= 1, "warm_steps", "at least 1")
         need(self, 0 <= self.warm_fresh_share <= 1, "warm_fresh_share", "a share in [0, 1]")
+        need(self, 0 <= self.fresh_share <= 1, "fresh_share", "a share in [0, 1]")
         need(self, self.rays_per_batch >= 1, "rays_per_batch", "at least 1")
         need(self, self.samples >= 8, "samples", "at least 8")
         need(self, self.grid_resolution >= 2, "grid_resolution", "at least 2")
@@ -242,7 +247,7 @@ class Trainer:
         self.rays = rays
         self.evals = evals
         # the rays of the photos the earlier submodel never saw (a warm start's fresh cameras): their
-        # ranges in the pixel array, drawn at warm_fresh_share of each batch (docs/design.md §2.7)
+        # ranges in the pixel array, drawn at fresh_share of each batch (docs/design.md §2.7)
         st = rays.pixels.starts
         self.fresh_lo = torch.tensor([int(st[k]) for k in fresh], dtype=torch.int64)
         self.fresh_n = torch.tensor([int(st[k + 1] - st[k]) for k in fresh], dtype=torch.int64)
@@ -350,11 +355,11 @@ class Trainer:
 
     def draw(self, n: int) -> torch.Tensor:
         """n ray indices: uniform over the block's rays; with fresh cameras (a warm start on new
-        photos) the first ``round(warm_fresh_share * n)`` uniform over the fresh cameras' rays
+        photos) the first ``round(fresh_share * n)`` uniform over the fresh cameras' rays
         instead, so the few photos of what changed are not outvoted by the many that trained the
         earlier submodel."""
         idx = torch.randint(0, len(self.rays), (n,), generator=self.gen)
-        k = round(self.recipe.warm_fresh_share * n) if self.warm else 0
+        k = round(self.recipe.fresh_share * n) if self.warm else 0
         total = int(self.fresh_n.sum())
         if k and total:
             u = torch.randint(0, total, (k,), generator=self.gen)
@@ -520,7 +525,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     out.mkdir(parents=True, exist_ok=True)
     threads, device = configure()
     info, rays, evals = data.info, data.rays, data.evals
-    # the photos the earlier submodel never saw, drawn at warm_fresh_share (docs/design.md §2.7)
+    # the photos the earlier submodel never saw, drawn at fresh_share (docs/design.md §2.7)
     fresh = (fresh_cameras(data, BlockData.load(Path(inputs["warm_data"])))
              if "warm" in inputs and "warm_data" in inputs else [])
     trainer = Trainer(recipe, info, rays, evals, data.prior, device, log, warm="warm" in inputs, fresh=fresh)
@@ -625,7 +630,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warm", type=Path, help="an earlier submodel of the block to start from (recipe steps, "
                                               "all hash levels from the start)")
     ap.add_argument("--warm-data", type=Path, help="with --warm: the data folder (python -m workers.gather) that "
-                                                   "submodel trained on; its photos set which are fresh")
+                                                   "submodel trained on; the photos it lacks are fresh "
+                                                   "(drawn at --set fresh_share=...)")
     ap.add_argument("--ckpt", type=Path, help="checkpoint folder: resume from its latest checkpoint, save to it")
     ap.add_argument("--threads", type=int, help="torch threads (default: OMP_NUM_THREADS or all usable CPUs)")
     args = ap.parse_args(argv)
