@@ -134,7 +134,9 @@ def main(argv: list[str] | None = None) -> int:
             f"{', '.join(visit['eval'])}) on the first run's frame with warm starts, and the same visit back "
             "without the pin (every block from scratch). Baked scene, PSNR at full resolution; old views: the first "
             "visit's held-out photos (the changed building is in some of them, as it now stands only in the new "
-            f"photos); unchanged views: the {len(unchanged)} of them that do not see it; new views: the held-out new "
+            "photos); unchanged views: "
+            + ("the one of them that does not see it" if len(unchanged) == 1 else f"the {len(unchanged)} of them that do not see it")
+            + "; new views: the held-out new "
             "photos of the changed building.\n\n"
             "The warm run's plan:\n\n```\n" + training + "\n```\n\n"
             "| run | id | train_block computed / cached | wall s | old views dB | unchanged views dB | new views dB | "

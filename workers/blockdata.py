@@ -191,7 +191,7 @@ def gather(scene_dir: Path, partition_dir: Path, block_id: str, recipe, log=prin
                            recipe.prior_margin * core_cell, recipe.prior_radius * core_cell)
     log(f"block {block_id}: {len(rays)} training rays from {len(near_of)} views, "
         f"{len(idx)} with sparse depth; {len(evals)} eval views; {len(pts_local)} points")
-    return BlockData(info, ground_local, rays, evals, prior, len(pts_local), recipe_fields(recipe))
+    return BlockData(info, ground_local, rays, evals, prior, recipe_fields(recipe))
 
 
 def recipe_fields(recipe) -> dict:
@@ -202,15 +202,15 @@ def recipe_fields(recipe) -> dict:
 @dataclass
 class BlockData:
     """A block's training data (:func:`gather`): its frame, the block-local ground height, training
-    rays, held-out views, the occupancy prior (R^3 bool), the scene's point count (for the log) and
-    the recipe fields it was gathered with."""
+    rays, held-out views, the occupancy prior (R^3 bool) and the recipe fields it was gathered with.
+    Nothing of the scene as a whole (its point count, camera indices, file names): a change elsewhere
+    in the scene must leave a block's data the same bytes."""
 
     info: BlockInfo
     ground_local: float
     rays: Rays
     evals: list[EvalView]
     prior: torch.Tensor
-    n_points: int
     recipe: dict
 
     def save(self, folder: Path) -> None:
@@ -236,7 +236,7 @@ class BlockData:
             "block": {"id": i.id, "center": [float(c) for c in i.center], "scale": float(i.scale),
                       "cell": [float(c) for c in i.cell], "z_range": [float(c) for c in i.z_range]},
             "ground_local": float(self.ground_local), "prior_resolution": int(self.prior.shape[0]),
-            "n_points": int(self.n_points), "recipe": self.recipe,
+            "recipe": self.recipe,
             "cameras": [_camera_json(c) for c in px.cams],
             "eval_views": [_camera_json(v.pixels.cams[0]) for v in self.evals]})
 
@@ -273,7 +273,7 @@ class BlockData:
             prior = torch.from_numpy(np.unpackbits(a["prior"])[:r ** 3].astype(bool).reshape(r, r, r))
         except (OSError, KeyError, TypeError, ValueError) as e:
             raise BadInput(f"{folder / DATA_NPZ}: not a block's data ({e})") from None
-        return cls(info, float(meta["ground_local"]), rays, evals, prior, int(meta["n_points"]), meta["recipe"])
+        return cls(info, float(meta["ground_local"]), rays, evals, prior, meta["recipe"])
 
 
 def fresh_cameras(now: BlockData, before: BlockData) -> list[int]:
@@ -288,7 +288,7 @@ def fresh_cameras(now: BlockData, before: BlockData) -> list[int]:
     >>> def data(cams, rgb):
     ...     px = PixelRays(cams, torch.arange(0, 2 * len(cams) + 1, 2), torch.tensor([0, 1] * len(cams)),
     ...                    torch.tensor(rgb, dtype=torch.uint8), np.ones(len(cams)))
-    ...     return BlockData(None, 0.0, Rays(px, np.zeros(3), 1.0, torch.zeros(0), torch.zeros(0)), [], None, 0, {})
+    ...     return BlockData(None, 0.0, Rays(px, np.zeros(3), 1.0, torch.zeros(0), torch.zeros(0)), [], None, {})
     >>> before = data([cam("a"), cam("b"), cam("c")], [[0, 0, 0]] * 6)
     >>> fresh_cameras(data([cam("a"), cam("b", 1.0), cam("c"), cam("d")], [[0, 0, 0]] * 5 + [[9, 0, 0]] + [[0, 0, 0]] * 2), before)
     [1, 2, 3]

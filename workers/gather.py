@@ -65,7 +65,7 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     data.save(Path(out))
     px = data.rays.pixels
     return {"block": recipe.block, "train_rays": len(data.rays), "cameras": len(px.cams),
-            "depth_targets": len(data.rays.depth_idx), "eval_views": len(data.evals), "points": data.n_points,
+            "depth_targets": len(data.rays.depth_idx), "eval_views": len(data.evals),
             "prior_occupied": float(data.prior.float().mean())}
 
 
