@@ -44,6 +44,19 @@ def test_revisit_zero_is_the_city_as_before():
     recorded = synth.recipe_json(recipe)
     assert "revisit" not in recorded and "revisit_views" not in recorded  # synth.json byte-identical
     assert "revisit" in synth.recipe_json(_recipe(TINY, {"revisit": 1}))
+    assert "revisit_elevation" not in synth.recipe_json(_recipe(TINY, {"revisit": 1}))  # at its default
+    assert synth.recipe_json(_recipe(TINY, {"revisit": 1, "revisit_elevation": 70}))["revisit_elevation"] == 70
+
+
+def test_steeper_new_photos_look_down_at_their_building_at_that_angle():
+    """revisit_elevation: the angle of each new photo's centre above the building's mid-height,
+    seen from the building (the camera looks at that point)."""
+    for elevation in (35.0, 70.0):
+        recipe = _recipe(TINY, {"revisit": 1, "revisit_elevation": elevation})
+        [v] = synth.later_visits(synth.build_city(recipe), recipe)
+        pitch = [np.degrees(np.arcsin(-c.R[2, 2])) for c in v.cams]  # R[:, 2]: the view direction
+        # a view that would stand inside something is lifted, so it looks down more steeply
+        assert min(pitch) == pytest.approx(elevation, abs=0.5) and np.median(pitch) < elevation + 0.5
 
 
 def test_revisit_keeps_the_old_photos_and_adds_new_ones_of_the_changed_building(visits):
@@ -90,6 +103,7 @@ def test_revisit_keeps_the_old_photos_and_adds_new_ones_of_the_changed_building(
     ({"revisit": -1}, "revisit"),
     ({"revisit": 1, "revisit_views": 0}, "revisit_views"),
     ({"revisit": 11, "n_buildings": 10}, "revisit"),
+    ({"revisit": 1, "revisit_elevation": 90}, "revisit_elevation"),
 ])
 def test_bad_revisit_is_one_line(data, key):
     with pytest.raises(BadInput) as e:

@@ -151,6 +151,10 @@ class Appearance:
         return self.exposure_stops > 0 or self.white_balance > 0
 
 
+#: the new photos' default elevation (docs/design.md §2.6), left out of synth.json as before it existed
+REVISIT_ELEVATION = 35.0
+
+
 @dataclass(frozen=True)
 class Recipe:
     """The procedural scene and its capture (defaults: the 'toycity' demo scene)."""
@@ -195,6 +199,9 @@ class Recipe:
         "building (raised, re-coloured) and adds revisit_views new photos of it; the earlier photos "
         "are kept byte for byte (see the module docstring)", 0)
     revisit_views: int = doc("new photos per visit back, on a ring around its changed building", 8)
+    revisit_elevation: float = doc("elevation of those photos above the building's mid-height, in degrees: "
+                                   "at 35 they see the district behind it to the horizon's edge, steeper "
+                                   "ones less of it", REVISIT_ELEVATION)
 
     @property
     def n_images(self) -> int:
@@ -255,6 +262,7 @@ class Recipe:
         need(a.seed >= 0, "appearance.seed", "an integer >= 0", a.seed)
         need(self.revisit >= 0, "revisit", "a number of visits back >= 0", self.revisit)
         need(self.revisit_views >= 1, "revisit_views", "a count >= 1", self.revisit_views)
+        need(10 <= self.revisit_elevation <= 85, "revisit_elevation", "degrees in [10, 85]", self.revisit_elevation)
         n_buildings = self.town.grid ** 2 if self.style == "town" else self.n_buildings
         need(self.revisit <= n_buildings, "revisit",
              f"at most the number of buildings ({n_buildings}): each visit back changes one more", self.revisit)
@@ -718,8 +726,8 @@ def changed_city(city: City, b: int) -> City:
 
 def revisit_cameras(city: City, recipe: Recipe, visit: int, b: int) -> list[Camera]:
     """``revisit_views`` photos of building ``b`` of ``city`` (as it stands after the change): on a
-    ring around it, evenly spaced in azimuth (jittered, with the capture's roll jitter), 35 degrees
-    above the building's mid-height at 1.9 times its size (the larger of its height and footprint
+    ring around it, evenly spaced in azimuth (jittered, with the capture's roll jitter),
+    ``revisit_elevation`` degrees above the building's mid-height at 1.9 times its size (the larger of its height and footprint
     diagonal: it fills about half the view), each looking at its centre at mid-height; a view that
     would stand inside something is lifted above it, as the aerial views are."""
     rng = np.random.default_rng([recipe.seed, 6, visit])
@@ -728,7 +736,7 @@ def revisit_cameras(city: City, recipe: Recipe, visit: int, b: int) -> list[Came
     top = float(city.box_z[boxes, 1].max())
     size = max(top, 2.0 * float(np.hypot(*city.box_h[base])))
     target = np.array([city.box_c[base, 0], city.box_c[base, 1], top / 2])
-    dist, elev = 1.9 * size, math.radians(35.0)
+    dist, elev = 1.9 * size, math.radians(recipe.revisit_elevation)
     fx, fy, cx, cy = intrinsics(recipe)
     n = recipe.revisit_views
     phase = rng.uniform(0, 2 * math.pi)
@@ -1632,6 +1640,8 @@ def recipe_json(recipe: Recipe) -> dict:
         del data["appearance"]
     if not recipe.revisit:  # and to the one before revisits
         del data["revisit"], data["revisit_views"]
+    if not recipe.revisit or recipe.revisit_elevation == REVISIT_ELEVATION:  # and before the elevation
+        del data["revisit_elevation"]
     return data
 
 
