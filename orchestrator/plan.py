@@ -68,6 +68,7 @@ class Plan:
     nodes: list[Node]
     left_out: list[dict[str, str]]
     warm: dict[str, Pinned] = field(default_factory=dict)  # node name -> its newest earlier artifact
+    earlier_data: dict[str, Pinned] = field(default_factory=dict)  # gather node -> the frame run's output
 
     def node(self, name: str) -> Node:
         return next(n for n in self.nodes if n.name == name)
@@ -85,7 +86,9 @@ def succeeded_runs(store: Store, name: str) -> list[dict]:
 
 
 def resolve_frame(cfg: Config, store: Store) -> dict[str, Pinned]:
-    """``ingest.frame_from`` as the pinned inputs {input name: Pinned} (empty when unset).
+    """``ingest.frame_from`` as the pinned inputs {input name: Pinned} (empty when unset), and per
+    ``gather[<id>]`` node of that run its output still stored ({node name: Pinned}: the block's
+    earlier data, which a gather keeps when the block's own content is as it was).
 
     ``latest`` is the newest succeeded run of the config's name, else the run id given, which must
     exist, have succeeded and belong to this config name (one-line ``BadInput`` otherwise). A run
@@ -124,6 +127,13 @@ def resolve_frame(cfg: Config, store: Store) -> dict[str, Pinned]:
             raise BadInput(f"{where}: the {made_by} output of run {pin.run_id} is not in the store (none "
                            "recorded, or collected by gc: name a run to keep it)") from None
         pins[name] = pin
+    for node, n in sorted((rec.get("nodes") or {}).items()):  # each block's data in that run (§2.7)
+        if n.get("stage") == GATHER and n.get("outputs"):
+            try:
+                store.open_tree(n["outputs"])
+            except (StoreError, ValueError):
+                continue  # collected: that block's data is gathered afresh
+            pins[node] = Pinned(rec["run_id"], node, n["outputs"])
     return pins
 
 
@@ -217,7 +227,8 @@ def build(cfg: Config, base: Path, frame: dict[str, Pinned] | None = None) -> Pl
         if frame and n.stage in PIN_INPUTS:
             name = PIN_INPUTS[n.stage][0]
             n.pinned[name] = frame[name]
-    return Plan(nodes, left_out)
+    earlier = {k: v for k, v in (frame or {}).items() if k.startswith(f"{GATHER}[")}
+    return Plan(nodes, left_out, earlier_data=earlier)
 
 
 # ------------------------------------------------------------------ which stage feeds which
@@ -318,8 +329,11 @@ def expand(cfg: Config, plan: Plan, done: Node, folder: Callable[[], Path]) -> l
     new: list[Node] = []
     level0 = [b["id"] for b in part["blocks"] if b["level"] == 0]
     for bid in level0:  # the block's data first, so that its training is keyed by that alone
-        new.append(Node(node_name(GATHER, bid), GATHER, gather.from_train(cfg.train, bid), _scene_inputs(),
-                        res.gather, block=bid))
+        g = Node(node_name(GATHER, bid), GATHER, gather.from_train(cfg.train, bid), _scene_inputs(),
+                 res.gather, block=bid)
+        if g.name in plan.earlier_data:  # a pinned frame: the block's data in that run
+            g.pinned["earlier"] = plan.earlier_data[g.name]
+        new.append(g)
     for bid in level0:
         new.append(Node(node_name(TRAIN_BLOCK, bid), TRAIN_BLOCK, dataclasses.replace(cfg.train, block=bid),
                         {"data": node_name(GATHER, bid)}, res.train_block, block=bid,

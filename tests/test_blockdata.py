@@ -192,3 +192,39 @@ def test_a_warm_start_draws_its_fresh_share_from_the_fresh_photos(city, tmp_path
     uniform = draws(rec, False, fresh)
     assert torch.equal(uniform, draws(rec, True, []))
     assert torch.equal(uniform, draws(recipe(fresh_share=0.0), True, fresh))
+
+
+def test_points_beyond_a_block_leave_its_own_content_as_it_was(city, tmp_path):
+    """Sparse points added in the far part of another block change this block's data (its prior's
+    far field, near bounds, depth targets) but not its own content, which a gather under a pinned
+    frame keeps (``same_own_content``); a point added inside its prism changes it."""
+    blocks = _block_boxes(city["partition"])
+    me, other = "L0_0_0", next(b for b in sorted(blocks) if b != "L0_0_0")
+    before = blockdata.BlockData.load(gathered(city, tmp_path / "d0", me))
+
+    def with_points(name, xyz):
+        scene = Scene.load(city["scene"])
+        scene.points = np.concatenate([scene.points, np.asarray(xyz, dtype=np.float64)])
+        scene.points_rgb = np.concatenate([scene.points_rgb, np.zeros((len(xyz), 3), dtype=np.uint8)])
+        scene.meta["frame"] = {"scene_sha256": hashlib.sha256((city["scene"] / "scene.json").read_bytes()).hexdigest()}
+        scene.save(tmp_path / name)
+        part_rec = parse(partition.Recipe, {"grid": [2, 1], "min_cameras": 2, "min_rays_per_camera": 16})
+        partition.run(part_rec, {"scene": tmp_path / name, "grid": city["partition"]}, tmp_path / f"{name}-part")
+        c = {"scene": tmp_path / name, "partition": tmp_path / f"{name}-part"}
+        return blockdata.BlockData.load(gathered(c, tmp_path / f"{name}-data", me))
+
+    x0, x1, y0, y1 = blocks[other]["cell"]
+    my = (y0 + y1) / 2
+    far_x = x1 - 0.1 * (x1 - x0) if blocks[other]["owned"][0] is not None else x0 + 0.1 * (x1 - x0)
+    rng = np.random.default_rng(0)
+    far = np.column_stack([np.full(40, far_x), my + rng.uniform(-1, 1, 40) * 0.3 * (y1 - y0), rng.uniform(0.5, 3.0, 40)])
+    away = with_points("far", far)
+    assert blockdata.same_own_content(away, before) and away.own_points == before.own_points
+    assert not (torch.equal(away.prior, before.prior) and torch.equal(away.rays.pixels.near, before.rays.pixels.near)
+                and torch.equal(away.rays.depth_s, before.rays.depth_s))  # the data itself did change
+    c0, c1, c2, c3 = blocks[me]["cell"]
+    z0, z1 = blocks[me]["z_range"]
+    inside = np.array([[(c0 + c1) / 2, (c2 + c3) / 2, (z0 + z1) / 2]])
+    near = with_points("inside", inside)
+    assert not blockdata.same_own_content(near, before) and near.own_points != before.own_points
+    assert blockdata.same_own_content(before, before)

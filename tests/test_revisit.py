@@ -427,10 +427,12 @@ def test_a_warm_refinement_freezes_the_blocks_whose_submodels_did_not_change(tmp
     from test_orchestrator import run_inline
 
     path = tiny_config(tmp_path, train={"steps": 2, "eval_every": 0, "ckpt_every": 0},
-                       refine={"mlp_steps": 2, "steps": 2, "ckpt_every": 0}, browser_check="off")
+                       refine={"mlp_steps": 2, "steps": 2, "ckpt_every": 0}, browser_check="off",
+                       partition={"grid": [3, 3]})
     first, store = run_inline(path, "tiny-20250101-000001-1")
-    back = ("source.synth.revisit=1", "ingest.frame_from=latest", "train.warm_start=true", "train.warm_steps=1",
-            "refine.warm_start=true", "refine.warm_steps=1")
+    # steep new photos of the changed building: they see some blocks of the 3x3 grid, not all
+    back = ("source.synth.revisit=1", "source.synth.revisit_elevation=70", "ingest.frame_from=latest",
+            "train.warm_start=true", "train.warm_steps=1", "refine.warm_start=true", "refine.warm_steps=1")
     cfg, base = config.load(path, sets=back)
     plan = planmod.build(cfg, base, planmod.resolve_frame(cfg, store))
     plan.warm = planmod.resolve_warm(cfg, store)
@@ -443,5 +445,13 @@ def test_a_warm_refinement_freezes_the_blocks_whose_submodels_did_not_change(tmp
     same = sorted(k[len("model:"):] for k, v in ref.node.inputs.items() if k.startswith("model:")
                   and second[v].digest == first[v].digest)
     assert list(ref.node.recipe.frozen) == same and ref.node.recipe.mlp_steps == 0
+    trained = [n for n in second if n.startswith("train_block[")]
+    cached = [n for n in trained if second[n].state is State.CACHED]
+    assert 0 < len(cached) < len(trained)  # some blocks untouched, some retrained
+    assert sorted(f"train_block[{b}]" for b in same) == sorted(cached)
+    for n in trained:  # a cached block's data is its earlier data, byte for byte (the gather kept it)
+        g = n.replace("train_block", "gather")
+        assert (second[g].digest == first[g].digest) == (n in cached)
+        assert ref.node.pinned and second[g].node.pinned["earlier"].digest == first[g].digest
     for b in same:
         assert second[f"bake[{b}]"].digest == first[f"bake[{b}]"].digest

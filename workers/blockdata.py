@@ -18,6 +18,7 @@ One failure policy: a file that is missing or does not fit is a ``BadInput`` nam
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -191,7 +192,50 @@ def gather(scene_dir: Path, partition_dir: Path, block_id: str, recipe, log=prin
                            recipe.prior_margin * core_cell, recipe.prior_radius * core_cell)
     log(f"block {block_id}: {len(rays)} training rays from {len(near_of)} views, "
         f"{len(idx)} with sparse depth; {len(evals)} eval views; {len(pts_local)} points")
-    return BlockData(info, ground_local, rays, evals, prior, recipe_fields(recipe))
+    return BlockData(info, ground_local, rays, evals, prior, recipe_fields(recipe),
+                     own_points_digest(scene.points, block, part))
+
+
+def own_points_digest(points: np.ndarray, block, part) -> str:
+    """sha256 of the sparse points (world, float64) in the block's prism: its cell widened by the
+    partition's margin on every inner side (unbounded on the outer ones, as the partition cuts it)
+    between its z range, sorted so that their order in the scene does not count. What a block's own
+    content is, beside its photos (:func:`same_own_content`)."""
+    x0, x1, y0, y1 = (float(v) for v in _attr(block, "cell"))
+    owned = list(_attr(block, "owned"))
+    margin = float(((_attr(part, "meta") or {}).get("recipe") or {}).get("margin", 0.0))
+    mx, my = margin * (x1 - x0), margin * (y1 - y0)
+    lo = [-np.inf if owned[0] is None else owned[0] - mx, -np.inf if owned[2] is None else owned[2] - my]
+    hi = [np.inf if owned[1] is None else owned[1] + mx, np.inf if owned[3] is None else owned[3] + my]
+    z0, z1 = (float(v) for v in _attr(block, "z_range"))
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    inside = P[(P[:, 0] >= lo[0]) & (P[:, 0] <= hi[0]) & (P[:, 1] >= lo[1]) & (P[:, 1] <= hi[1])
+               & (P[:, 2] >= z0) & (P[:, 2] <= z1)]
+    inside = inside[np.lexsort(inside.T[::-1])]
+    return hashlib.sha256(np.ascontiguousarray(inside).tobytes()).hexdigest()
+
+
+def same_own_content(now: BlockData, before: BlockData) -> bool:
+    """Whether a block's own content is what it was in ``before`` (an earlier run's data of it, on
+    the same pinned grid): the same frame, prism and recipe, the same photos as they were (poses,
+    intrinsics, the same pixels and colours, in order), the same held-out views, and the same
+    sparse points in its prism. What may differ is only what the rest of the scene lends it: the
+    prior's far field, its photos' near bounds and the depth targets of rays that end beyond it
+    (docs/design.md §2.7)."""
+    a, b = now.rays.pixels, before.rays.pixels
+    if not (now.own_points and now.own_points == before.own_points and now.recipe == before.recipe
+            and _info_json(now.info) == _info_json(before.info)
+            and [_camera_json(c) for c in a.cams] == [_camera_json(c) for c in b.cams]
+            and all(torch.equal(x, y) for x, y in ((a.starts, b.starts), (a.pix, b.pix), (a.rgb8, b.rgb8)))
+            and len(now.evals) == len(before.evals)):
+        return False
+    return all(_camera_json(u.pixels.cams[0]) == _camera_json(v.pixels.cams[0]) and torch.equal(u.mask, v.mask)
+               and torch.equal(u.image, v.image) for u, v in zip(now.evals, before.evals))
+
+
+def _info_json(i: BlockInfo) -> dict:
+    return {"id": i.id, "center": [float(c) for c in i.center], "scale": float(i.scale),
+            "cell": [float(c) for c in i.cell], "z_range": [float(c) for c in i.z_range]}
 
 
 def recipe_fields(recipe) -> dict:
@@ -212,6 +256,7 @@ class BlockData:
     evals: list[EvalView]
     prior: torch.Tensor
     recipe: dict
+    own_points: str = ""  # sha256 of the sparse points in the block's prism (:func:`own_points_digest`)
 
     def save(self, folder: Path) -> None:
         """``data.json`` (frame, cameras, counts, recipe) and ``data.npz`` (every array, bit for bit)."""
@@ -230,11 +275,9 @@ class BlockData:
             w.add(f"eval{i}_rgb8", v.pixels.rgb8.numpy())
             w.add(f"eval{i}_near", v.pixels.near.numpy())
         w.close()
-        i = self.info
         write_json(folder / DATA_JSON, {
             "format": FORMAT,
-            "block": {"id": i.id, "center": [float(c) for c in i.center], "scale": float(i.scale),
-                      "cell": [float(c) for c in i.cell], "z_range": [float(c) for c in i.z_range]},
+            "block": _info_json(self.info), "own_points_sha256": self.own_points,
             "ground_local": float(self.ground_local), "prior_resolution": int(self.prior.shape[0]),
             "recipe": self.recipe,
             "cameras": [_camera_json(c) for c in px.cams],
@@ -273,7 +316,8 @@ class BlockData:
             prior = torch.from_numpy(np.unpackbits(a["prior"])[:r ** 3].astype(bool).reshape(r, r, r))
         except (OSError, KeyError, TypeError, ValueError) as e:
             raise BadInput(f"{folder / DATA_NPZ}: not a block's data ({e})") from None
-        return cls(info, float(meta["ground_local"]), rays, evals, prior, meta["recipe"])
+        return cls(info, float(meta["ground_local"]), rays, evals, prior, meta["recipe"],
+                   meta.get("own_points_sha256", ""))
 
 
 def fresh_cameras(now: BlockData, before: BlockData) -> list[int]:
