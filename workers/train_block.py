@@ -37,9 +37,10 @@ Warm start (optional input ``warm``: an earlier submodel of the block, same loca
 architecture): the field starts from its weights, every hash level from the first step; the prior,
 the occupancy grid and Adam start afresh (docs/design.md §2.7). With input ``warm_data`` too (the
 data that submodel trained on) the photos it never saw, new or re-shot (``blockdata.fresh_cameras``),
-fill ``fresh_share`` of each batch (the orchestrator's warm form sets it to ``warm_fresh_share``) and the rest is drawn over all the block's rays: the few
-photos of what changed are not outvoted by the many that trained the earlier submodel, which are
-replayed so that what did not change is kept.
+fill ``fresh_share`` of each batch (the orchestrator's warm form sets it to ``warm_fresh_share``)
+and the rest is drawn over all the block's rays: the few photos of what changed are not outvoted
+by the many that trained the earlier submodel, which are replayed so that what did not change is
+kept.
 
 Checkpoints (``ckpt.save`` every ``ckpt_every`` steps; one ``state.safetensors`` with the model's
 state dict, Adam state, occupancy grid, RNG states, step, wall time, and the log so far) make a
