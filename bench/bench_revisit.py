@@ -1,4 +1,5 @@
-"""A visit back to the demo city: what retrains, what it costs, and how the changed building looks.
+"""A visit back to a procedural city (the demo's by default): what retrains, what it costs, and how the
+changed building looks.
 
 Three runs of configs/toycity.yaml in one store: the first visit (the demo); a visit back
 (``source.synth.revisit=1``: one building raised and re-coloured, 8 new photos of it, every 4th held
@@ -9,7 +10,7 @@ scene's PSNR on the first visit's held-out views and on the new held-out photos 
 building, and how many bakes of untouched blocks came out byte-identical to the first run's. The
 warm run's ``plan`` (which blocks train and why) is printed first.
 
-    python bench/bench_revisit.py --work DIR [--store PATH] [--set KEY=VALUE ...] [--write]
+    python bench/bench_revisit.py --work DIR [--config YAML] [--store PATH] [--set KEY=VALUE ...] [--write]
 
 Three demo runs (about 25 min on 2 cores, AMD EPYC, after the demo itself); WORK/runs.json
 keeps the runs that computed, per set of overrides, so a rerun only rescores.
@@ -78,6 +79,8 @@ def counts(rec: dict, stage: str) -> tuple[int, int]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", type=Path, required=True)
+    ap.add_argument("--config", type=Path, default=CONFIG, help="a synth config (default: the demo's); another "
+                    "config's results get their own section")
     ap.add_argument("--store", type=Path, help="store to use (default WORK/store; the demo's: its first run is cached)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a config override for every run")
     ap.add_argument("--write", action="store_true", help="replace this benchmark's section of docs/benchmarks.md")
@@ -86,22 +89,26 @@ def main(argv: list[str] | None = None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     store_path = (args.store or work / "store").resolve()
     common = ["--store", str(store_path), *[x for kv in args.set for x in ("--set", kv)]]
-    cfg, base = configmod.load(CONFIG, store=str(store_path))
+    config = args.config.resolve()
+    cfg, base = configmod.load(config, store=str(store_path))
+    if cfg.source.kind != "synth":
+        raise SystemExit(f"{config}: a visit back needs the procedural city (source.kind synth)")
+    heading = HEADING if config == CONFIG.resolve() else f"{HEADING} ({cfg.name})"
     store = open_store(cfg, base)
     # the runs that computed (a rerun of the bench would find every node cached): kept per override set
     book = work / "runs.json"
     runs = json.loads(book.read_text()) if book.exists() else {}
-    tag = " ".join(args.set) or "-"
+    tag = " ".join(([] if config == CONFIG.resolve() else [str(config)]) + args.set) or "-"
     ids = runs.get(tag, {})
     if not all(_exists(store, ids.get(k)) for k in ("first", "warm", "full", "plan")):
-        ids = {"first": run_id_of(orchestrator(["run", str(CONFIG), *common], work / "first.log"))}
+        ids = {"first": run_id_of(orchestrator(["run", str(config), *common], work / "first.log"))}
         warm_sets = [*BACK, "--set", f"ingest.frame_from={ids['first']}", "--set", "train.warm_start=true",
                      "--set", "refine.warm_start=true"]
-        plan_text = subprocess.run([sys.executable, "-m", "orchestrator", "plan", str(CONFIG), *common, *warm_sets],
+        plan_text = subprocess.run([sys.executable, "-m", "orchestrator", "plan", str(config), *common, *warm_sets],
                                    cwd=ROOT, capture_output=True, text=True, check=True).stdout
         ids["plan"] = plan_text[plan_text.index("training:"):].split("\n\n")[0]
-        ids["warm"] = run_id_of(orchestrator(["run", str(CONFIG), *common, *warm_sets], work / "warm.log"))
-        ids["full"] = run_id_of(orchestrator(["run", str(CONFIG), *common, *BACK], work / "full.log"))
+        ids["warm"] = run_id_of(orchestrator(["run", str(config), *common, *warm_sets], work / "warm.log"))
+        ids["full"] = run_id_of(orchestrator(["run", str(config), *common, *BACK], work / "full.log"))
         runs[tag] = ids
         book.write_text(json.dumps(runs, indent=1, sort_keys=True) + "\n")
     training = ids["plan"]
@@ -128,7 +135,10 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(f"| {k} | `{r['run_id']}` | {tc} / {tk} | {wall:.0f} | {old:.2f} | {kept} | {new} | "
                     f"{same} of {len(first_bakes)} |")
     sets = "".join(f" --set {kv}" for kv in args.set)
-    text = (f"{HEADING}\n\n`python bench/bench_revisit.py --work DIR{sets}` ({cpu_model()}). The demo city, then a visit "
+    default = config == CONFIG.resolve()
+    where = "" if default else f" --config {config.relative_to(ROOT) if config.is_relative_to(ROOT) else config}"
+    city = "The demo city" if default else f"The city of {config.name}"
+    text = (f"{heading}\n\n`python bench/bench_revisit.py --work DIR{where}{sets}` ({cpu_model()}). {city}, then a visit "
             f"back (`source.synth.revisit=1`: building {visit['building']} raised from {visit['height_m'][0]:.1f} m to "
             f"{visit['height_m'][1]:.1f} m and re-coloured, {len(visit['views'])} new photos of it, held out "
             f"{', '.join(visit['eval'])}) on the first run's frame with warm starts, and the same visit back "
@@ -144,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
             "| --- | --- | --- | --- | --- | --- | --- | --- |\n" + "\n".join(rows) + "\n")
     print(text)
     if args.write:
-        write_section(HEADING, text)
+        write_section(heading, text)
     return 0
 
 
