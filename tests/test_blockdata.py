@@ -143,6 +143,14 @@ def test_a_warm_start_begins_from_the_earlier_submodel(city, tmp_path, monkeypat
     with pytest.raises(BadInput, match="block 'L0_0_0', expected 'L0_1_0'"):
         tb.run(recipe(block="L0_1_0", steps=1), {"data": gathered(city, tmp_path / "d1", "L0_1_0"),
                                                  "warm": tmp_path / "cold"}, tmp_path / "elsewhere")
+    # another block's data as the earlier data: one line, nothing written
+    with pytest.raises(BadInput, match=r"block 'L0_1_0', expected 'L0_0_0' \(input warm_data\)") as e:
+        tb.run(still, {"data": d, "warm": tmp_path / "cold", "warm_data": tmp_path / "d1"}, tmp_path / "wrong")
+    assert "\n" not in str(e.value) and not (tmp_path / "wrong").exists()
+    with pytest.raises(BadInput, match="block 'L0_1_0', expected 'L0_0_0'") as e:
+        gather.run(gather.from_train(recipe(), "L0_0_0"), {"scene": city["scene"], "partition": city["partition"],
+                                                           "earlier": tmp_path / "d1"}, tmp_path / "g")
+    assert "\n" not in str(e.value) and not (tmp_path / "g").exists()
 
 
 def _with_cameras(data: blockdata.BlockData, cams: list, rgb8: torch.Tensor) -> blockdata.BlockData:

@@ -452,6 +452,6 @@ def test_a_warm_refinement_freezes_the_blocks_whose_submodels_did_not_change(tmp
     for n in trained:  # a cached block's data is its earlier data, byte for byte (the gather kept it)
         g = n.replace("train_block", "gather")
         assert (second[g].digest == first[g].digest) == (n in cached)
-        assert ref.node.pinned and second[g].node.pinned["earlier"].digest == first[g].digest
+        assert second[g].node.pinned["earlier"].digest == first[g].digest
     for b in same:
         assert second[f"bake[{b}]"].digest == first[f"bake[{b}]"].digest

@@ -193,24 +193,16 @@ def gather(scene_dir: Path, partition_dir: Path, block_id: str, recipe, log=prin
     log(f"block {block_id}: {len(rays)} training rays from {len(near_of)} views, "
         f"{len(idx)} with sparse depth; {len(evals)} eval views; {len(pts_local)} points")
     return BlockData(info, ground_local, rays, evals, prior, recipe_fields(recipe),
-                     own_points_digest(scene.points, block, part))
+                     own_points_digest(scene.points, part.prism(block)))
 
 
-def own_points_digest(points: np.ndarray, block, part) -> str:
-    """sha256 of the sparse points (world, float64) in the block's prism: its cell widened by the
-    partition's margin on every inner side (unbounded on the outer ones, as the partition cuts it)
-    between its z range, sorted so that their order in the scene does not count. What a block's own
+def own_points_digest(points: np.ndarray, box: np.ndarray) -> str:
+    """sha256 of the sparse points (world, float64) in ``box`` (the block's prism,
+    ``Partition.prism``), sorted so that their order in the scene does not count. What a block's own
     content is, beside its photos (:func:`same_own_content`)."""
-    x0, x1, y0, y1 = (float(v) for v in _attr(block, "cell"))
-    owned = list(_attr(block, "owned"))
-    margin = float(((_attr(part, "meta") or {}).get("recipe") or {}).get("margin", 0.0))
-    mx, my = margin * (x1 - x0), margin * (y1 - y0)
-    lo = [-np.inf if owned[0] is None else owned[0] - mx, -np.inf if owned[2] is None else owned[2] - my]
-    hi = [np.inf if owned[1] is None else owned[1] + mx, np.inf if owned[3] is None else owned[3] + my]
-    z0, z1 = (float(v) for v in _attr(block, "z_range"))
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    inside = P[(P[:, 0] >= lo[0]) & (P[:, 0] <= hi[0]) & (P[:, 1] >= lo[1]) & (P[:, 1] <= hi[1])
-               & (P[:, 2] >= z0) & (P[:, 2] <= z1)]
+    lo, hi = box[0::2], box[1::2]
+    inside = P[np.all((P >= lo) & (P <= hi), axis=1)]
     inside = inside[np.lexsort(inside.T[::-1])]
     return hashlib.sha256(np.ascontiguousarray(inside).tobytes()).hexdigest()
 

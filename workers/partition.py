@@ -196,6 +196,18 @@ class Block:
                    n_rays=int(d.get("n_rays", 0)), view_px=float(d.get("view_px", 0.0)))
 
 
+def prism_xy(owned, margin_xy) -> list[float]:
+    """[xmin, xmax, ymin, ymax] of a block's prism: its owned region (``None``: unbounded) widened by
+    ``margin_xy`` on every bounded side; unbounded sides stay infinite.
+
+    >>> prism_xy((None, 10.0, 0.0, None), (1.0, 2.0))
+    [-inf, 11.0, -2.0, inf]
+    """
+    mx, my = margin_xy
+    return [-np.inf if owned[0] is None else owned[0] - mx, np.inf if owned[1] is None else owned[1] + mx,
+            -np.inf if owned[2] is None else owned[2] - my, np.inf if owned[3] is None else owned[3] + my]
+
+
 class Partition:
     """Blocks of every level, their ownership, and (from the folder) their per-camera pixel masks."""
 
@@ -234,6 +246,13 @@ class Partition:
         if id not in self._index:
             raise KeyError(f"no block {id!r} (known: {', '.join(b.id for b in self.blocks)})")
         return self.blocks[self._index[id]]
+
+    def prism(self, b: Block) -> np.ndarray:
+        """(6,) xmin xmax ymin ymax zmin zmax of block ``b``'s prism, as the partition cut it: its owned
+        region widened by the recipe's ``margin`` of its level's cell, between its z range."""
+        margin = float((self.meta.get("recipe") or {}).get("margin", 0.0))
+        cell = self.levels[b.level].cell
+        return np.array(prism_xy(b.owned, (margin * cell[0], margin * cell[1])) + list(b.z_range))
 
     def level_blocks(self, level: int) -> list[Block]:
         return [b for b in self.blocks if b.level == level]
@@ -517,9 +536,7 @@ class _Builder:
         cell = (float(xlo), float(xhi), float(ylo), float(yhi))
         owned = (None if i0 == 0 else float(xe[i0]), None if i1 >= lv.nx else float(xe[i1]),
                  None if j0 == 0 else float(ye[j0]), None if j1 >= lv.ny else float(ye[j1]))
-        mx, my = r.margin * lv.cell[0], r.margin * lv.cell[1]
-        box = [-np.inf if owned[0] is None else owned[0] - mx, np.inf if owned[1] is None else owned[1] + mx,
-               -np.inf if owned[2] is None else owned[2] - my, np.inf if owned[3] is None else owned[3] + my]
+        box = prism_xy(owned, (r.margin * lv.cell[0], r.margin * lv.cell[1]))
         sel = ((self.P[:, 0] >= box[0]) & (self.P[:, 0] <= box[1]) &
                (self.P[:, 1] >= box[2]) & (self.P[:, 1] <= box[3]))
         z = self.P[sel, 2]

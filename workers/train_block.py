@@ -252,6 +252,7 @@ class Trainer:
         st = rays.pixels.starts
         self.fresh_lo = torch.tensor([int(st[k]) for k in fresh], dtype=torch.int64)
         self.fresh_n = torch.tensor([int(st[k + 1] - st[k]) for k in fresh], dtype=torch.int64)
+        self.fresh_ends = torch.cumsum(self.fresh_n, 0)
         params = [p for p in self.model.parameters() if p.requires_grad]
         groups = [{"params": params, "lr_scale": 1.0}]
         self.appearance = None
@@ -361,12 +362,10 @@ class Trainer:
         earlier submodel."""
         idx = torch.randint(0, len(self.rays), (n,), generator=self.gen)
         k = round(self.recipe.fresh_share * n) if self.warm else 0
-        total = int(self.fresh_n.sum())
-        if k and total:
-            u = torch.randint(0, total, (k,), generator=self.gen)
-            ends = torch.cumsum(self.fresh_n, 0)
-            cam = torch.searchsorted(ends, u, right=True)
-            idx[:k] = self.fresh_lo[cam] + u - (ends[cam] - self.fresh_n[cam])
+        if k and len(self.fresh_ends) and int(self.fresh_ends[-1]):
+            u = torch.randint(0, int(self.fresh_ends[-1]), (k,), generator=self.gen)
+            cam = torch.searchsorted(self.fresh_ends, u, right=True)
+            idx[:k] = self.fresh_lo[cam] + u - (self.fresh_ends[cam] - self.fresh_n[cam])
         return idx
 
     def probe_points(self, n: int) -> torch.Tensor:
@@ -522,13 +521,18 @@ def run(recipe: Recipe, inputs: dict[str, Path], out: Path, ckpt: Checkpointer |
     log = log or (lambda s: print(s, file=sys.stderr, flush=True))
     t_start = time.perf_counter()
     data = load_data(recipe, inputs, log)
+    # the photos the earlier submodel never saw, drawn at fresh_share (docs/design.md §2.7)
+    fresh = []
+    if "warm" in inputs and "warm_data" in inputs:
+        before = BlockData.load(Path(inputs["warm_data"]))
+        if before.info.id != data.info.id:
+            raise BadInput(f"{Path(inputs['warm_data'])}: data of block {before.info.id!r}, expected {data.info.id!r} "
+                           "(input warm_data)")
+        fresh = fresh_cameras(data, before)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     threads, device = configure()
     info, rays, evals = data.info, data.rays, data.evals
-    # the photos the earlier submodel never saw, drawn at fresh_share (docs/design.md §2.7)
-    fresh = (fresh_cameras(data, BlockData.load(Path(inputs["warm_data"])))
-             if "warm" in inputs and "warm_data" in inputs else [])
     trainer = Trainer(recipe, info, rays, evals, data.prior, device, log, warm="warm" in inputs, fresh=fresh)
     resumed = False
     if ckpt is not None:
